@@ -1,0 +1,64 @@
+"""``mmar bench <name>``: measured speed and memory, written as JSON into ``results/bench/``.
+
+Speed targets are checked here, never with timed assertions in tests. Each benchmark is a module of
+this package with a ``run(args) -> dict`` function and an ``add_arguments(parser)`` function.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from mmar.paths import RESULTS_DIR
+from mmar.utils import write_json
+
+BENCHMARKS = {
+    "prepare": "mmar.bench.prepare",
+}
+
+
+def machine() -> dict:
+    return {
+        "python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform(),
+        "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
+    }  # fmt: skip
+
+
+def peak_rss_mb() -> dict[str, float]:
+    """Peak resident memory of this process and of the largest child so far (Linux ru_maxrss is KiB)."""
+    import resource
+
+    return {
+        "self_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "child_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+    }
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="mmar bench", description=__doc__)
+    sub = parser.add_subparsers(dest="name", required=True)
+    for name, module in BENCHMARKS.items():
+        mod = importlib.import_module(module)
+        mod.add_arguments(sub.add_parser(name, help=(mod.__doc__ or "").strip().splitlines()[0]))
+    for p in sub.choices.values():
+        p.add_argument(
+            "--out", type=Path, default=RESULTS_DIR / "bench", help="folder for the JSON"
+        )
+    args = parser.parse_args(argv)
+    started = time.time()
+    result = importlib.import_module(BENCHMARKS[args.name]).run(args)
+    record = {"benchmark": args.name, "machine": machine(), "started": started, **result}
+    path = args.out / f"{args.name}.json"
+    write_json(path, record)
+    json.dump(result, sys.stdout, indent=1, default=str)
+    print(f"\nwritten: {path}")
+    return 0

@@ -1,0 +1,39 @@
+"""The ``mmar`` command: one subcommand per task, each in the module that owns it.
+
+Subcommands are imported lazily so ``mmar --help`` stays instant. Each entry points at a function
+taking the remaining argument list (Hydra-style ``key=value`` overrides or its own flags).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "prepare": ("mmar.data.prepare", "Prepare a protocol's processed store (Hydra overrides)"),
+    "bench": ("mmar.bench", "Run a benchmark and write JSON into results/bench/"),
+}
+
+
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: mmar <command> [args...]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"mmar: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.cli(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

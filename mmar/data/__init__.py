@@ -1,0 +1,1 @@
+"""Motion data: AMASS reading, features, protocols, the processed store and the DataModule."""

@@ -1,0 +1,151 @@
+"""``MotionDataModule``: random training windows and whole validation/test sequences from a store.
+
+Training follows the release's notion of an epoch: ``windows_per_sequence`` random windows of
+``window`` frames from every training sequence long enough to hold one (shorter ones are dropped).
+Windows are gathered a whole batch at a time (``__getitems__``) with one fancy-index per field on the
+memory-mapped arrays, so a 512-window batch costs a handful of reads, not thousands.
+
+Validation holds out ``val_fraction`` of the training sequences, chosen by a hash of their names (stable
+across runs and machines); ``val_on_test=True`` validates on the test split as the release does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from mmar.data.store import MotionStore, StoreError, StoreSplit
+
+
+def _as_batch(batch):
+    return batch  # datasets below return ready batches; a module-level function pickles to workers
+
+
+def held_out(names: list[str], fraction: float) -> np.ndarray:
+    """Boolean mask of the ``round(fraction * n)`` (at least one) sequences held out for validation.
+
+    They are the names with the smallest hashes: the choice is stable across runs and machines and
+    does not depend on the order of the split list.
+    """
+    if fraction <= 0 or len(names) < 2:
+        return np.zeros(len(names), dtype=bool)
+    digests = np.array([hashlib.sha256(n.encode()).hexdigest() for n in names])
+    count = min(len(names) - 1, max(1, round(fraction * len(names))))
+    mask = np.zeros(len(names), dtype=bool)
+    mask[np.argsort(digests, kind="stable")[:count]] = True
+    return mask
+
+
+class WindowDataset(Dataset):
+    """``windows_per_sequence`` random windows of each eligible sequence, batched by ``__getitems__``."""
+
+    def __init__(
+        self, split: StoreSplit, sequences: np.ndarray, window: int, windows_per_sequence: int
+    ):
+        lengths = split.lengths[sequences]
+        self.split, self.window, self.per_sequence = split, window, windows_per_sequence
+        self.sequences = sequences[lengths >= window]
+        if len(self.sequences) == 0:
+            raise StoreError(f"{split.path}: no training sequence has {window} frames")
+
+    def __len__(self) -> int:
+        return len(self.sequences) * self.per_sequence
+
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        seq = self.sequences[np.asarray(indices) // self.per_sequence]
+        starts = self.split.offsets[seq]
+        room = self.split.offsets[seq + 1] - starts - self.window + 1
+        # torch's generator: seeded per worker and per epoch by Lightning's seed_everything(workers=True).
+        starts = starts + (torch.rand(len(seq)).numpy() * room).astype(np.int64)
+        frames = (starts[:, None] + np.arange(self.window)).reshape(-1)
+        return {
+            key: torch.from_numpy(np.ascontiguousarray(arr[frames])).reshape(
+                len(seq), self.window, *arr.shape[1:]
+            )
+            for key, arr in self.split.fields.items()
+        }
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([index]).items()}
+
+
+class SequenceDataset(Dataset):
+    """Whole sequences, one per item, as a batch of one (``B = 1``) with its ``name``."""
+
+    def __init__(self, split: StoreSplit, sequences: np.ndarray | None = None):
+        self.split = split
+        self.sequences = np.arange(len(split)) if sequences is None else sequences
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    def __getitem__(self, index: int) -> dict:
+        i = int(self.sequences[index])
+        item = {k: torch.from_numpy(np.array(v))[None] for k, v in self.split.sequence(i).items()}
+        item["name"] = [self.split.names[i]]
+        return item
+
+
+class MotionDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        store: str | MotionStore,
+        window: int = 20,
+        windows_per_sequence: int = 500,
+        batch_size: int = 512,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        val_fraction: float = 0.1,
+        val_on_test: bool = False,
+        max_val_sequences: int | None = None,
+    ):
+        super().__init__()
+        self.store = store if isinstance(store, MotionStore) else MotionStore.open(store)
+        self.window, self.windows_per_sequence = window, windows_per_sequence
+        self.batch_size, self.num_workers, self.pin_memory = batch_size, num_workers, pin_memory
+        self.val_on_test, self.max_val_sequences = val_on_test, max_val_sequences
+        train = self.store.split("train")
+        val_mask = (
+            np.zeros(len(train), bool) if val_on_test else held_out(train.names, val_fraction)
+        )
+        self.train_sequences = np.flatnonzero(~val_mask)
+        self.val_sequences = np.flatnonzero(val_mask)
+
+    @property
+    def tracked_joints(self) -> tuple[int, ...]:
+        return self.store.tracked_joints
+
+    def _loader(self, dataset: Dataset, shuffle: bool, batch_size: int | None) -> DataLoader:
+        return DataLoader(
+            dataset, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers,
+            pin_memory=self.pin_memory, collate_fn=_as_batch, persistent_workers=self.num_workers > 0,
+        )  # fmt: skip
+
+    def train_dataset(self) -> WindowDataset:
+        split = self.store.split("train")
+        return WindowDataset(split, self.train_sequences, self.window, self.windows_per_sequence)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_dataset(), shuffle=True, batch_size=self.batch_size)
+
+    def val_dataset(self) -> SequenceDataset:
+        if self.val_on_test:
+            dataset = SequenceDataset(self.store.split("test"))
+        else:
+            dataset = SequenceDataset(self.store.split("train"), self.val_sequences)
+        if self.max_val_sequences is not None:
+            dataset.sequences = dataset.sequences[: self.max_val_sequences]
+        return dataset
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_dataset(), shuffle=False, batch_size=None)
+
+    def test_dataset(self) -> SequenceDataset:
+        return SequenceDataset(self.store.split("test"))
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.test_dataset(), shuffle=False, batch_size=None)

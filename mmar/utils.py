@@ -1,0 +1,80 @@
+"""Small shared helpers: atomic writes, stable hashing, JSON."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import tempfile
+import zipfile
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds.
+
+    Readers never see a half-written file and an interrupt leaves what was there before intact.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}"
+    )
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        tmp_path.unlink(missing_ok=True)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write JSON atomically (sorted keys, so equal objects give equal files)."""
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n")
+
+
+def stable_hash(obj: Any, length: int = 16) -> str:
+    """A short hex digest of a JSON-serialisable object, independent of dict order."""
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:length]
+
+
+def plain(cfg: Any) -> Any:
+    """A resolved plain-Python copy of an OmegaConf config (anything else is returned as is)."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    if isinstance(cfg, DictConfig | ListConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return cfg
+
+
+class NpzError(ValueError):
+    """Why an ``.npz`` archive could not be read (without the file name; callers add it)."""
+
+
+def read_npz(source: str | Path | bytes, keys: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """All (or the named) arrays of an ``.npz`` archive, never unpickling; problems -> :class:`NpzError`."""
+    import numpy as np
+
+    data = source if isinstance(source, bytes) else Path(source).read_bytes()
+    if not data.startswith(b"PK"):
+        raise NpzError("not an .npz archive (no zip header)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            return {k: npz[k] for k in npz.files if keys is None or k in keys}
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as err:
+        raise NpzError(f"not a readable .npz archive (truncated or corrupt: {err})") from err
+    except ValueError as err:
+        if "pickle" in str(err):
+            raise NpzError(
+                "holds pickled objects; refusing to unpickle (allow_pickle=False)"
+            ) from err
+        raise NpzError(f"unreadable array ({err})") from err

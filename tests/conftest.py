@@ -1,0 +1,51 @@
+"""Shared fixtures: the protocol skeleton, the shared reference data, temporary caches."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from mmar.body import Skeleton
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _find_shared() -> Path | None:
+    """../shared (reference values, split lists, CMU clips): tests and CI data, never committed."""
+    candidates = [os.environ.get("MMAR_SHARED_DIR"), REPO.parent / "shared", "/work/shared"]
+    for candidate in candidates:
+        if candidate and (Path(candidate) / "reference").is_dir():
+            return Path(candidate)
+    return None
+
+
+SHARED = _find_shared()
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    if SHARED is None:
+        pytest.skip("../shared (reference data) not found; set MMAR_SHARED_DIR")
+    return SHARED
+
+
+@pytest.fixture(scope="session")
+def reference_dir(shared_dir: Path) -> Path:
+    return shared_dir / "reference"
+
+
+@pytest.fixture(scope="session")
+def skeleton() -> Skeleton:
+    return Skeleton.smplh_male()
+
+
+@pytest.fixture(autouse=True)
+def _deterministic(tmp_path, monkeypatch):
+    """Every test: fixed seeds, a private cache and W&B offline, nothing written into the repo."""
+    torch.manual_seed(0)
+    monkeypatch.setenv("MMAR_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb"))
