@@ -1,0 +1,1 @@
+"""Evaluation: the published metrics (:mod:`mmar.eval.metrics`) and the evaluation protocol."""
