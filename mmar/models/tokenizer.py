@@ -1,0 +1,175 @@
+"""The TMT VQ-VAE (DESIGN.md §7): a motion window to a multi-scale token pyramid and back.
+
+Encoder: Linear(22 * 6 -> width) + sine positions -> ``enc_layers`` Transformer layers -> LayerNorm
+-> bias-free Linear(width -> width) -> Linear(width -> code_dim). The multi-scale quantiser
+(:mod:`mmar.models.quantizer`) turns that into per-scale indices and ``f_hat``. Decoder (the
+released version): Linear(J * 18 -> code_dim) on the trackers, concatenated with ``f_hat``, ->
+Linear(2 * code_dim -> width) + sine positions -> ``dec_layers`` layers -> LayerNorm -> bias-free
+Linear -> a 2-layer MLP to 22 * 6. ``decoder_trackers=False`` drops the tracker input.
+
+The layers are ``torch.nn.TransformerEncoderLayer`` in pre-norm form (``norm_first=True``, GELU,
+FFN ratio 4): the GPT-style block that a stack ending in its own LayerNorm implies. Its dropout
+covers the attention weights and both residual branches (and, beyond the release, the FFN hidden).
+
+The defaults are the S1/S2 preset; S3 is ``codebook_size=2048, code_dim=256, enc_layers=6,
+dec_layers=6``. ``continuous=True`` is the ``continuous_ae`` ablation (see the quantiser).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor, nn
+
+from mmar.data.features import TRACKER_DIM
+from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
+
+ROT6D = 6
+
+
+@dataclass
+class TokenizerConfig(QuantizerConfig):
+    """The network fields; the quantiser's (code_dim, codebook_size, scales, ...) are inherited."""
+
+    num_joints: int = 22
+    tracker_joints: int = 3  # J: 3 (S1/S3) or 4 (S2)
+    window: int = 20
+    width: int = 512
+    heads: int = 4
+    enc_layers: int = 4
+    dec_layers: int = 4
+    dropout: float = 0.1
+    ffn_ratio: int = 4
+    decoder_trackers: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.scales[-1] != self.window:
+            raise ValueError(
+                f"TokenizerConfig: the finest scale must be the window {self.window}, "
+                f"got scales {self.scales}"
+            )
+        if self.heads < 1 or self.width % self.heads:
+            raise ValueError(
+                f"TokenizerConfig: width {self.width} must be a multiple of heads {self.heads}"
+            )
+        for field in ("num_joints", "tracker_joints", "enc_layers", "dec_layers", "ffn_ratio"):
+            if getattr(self, field) < 1:
+                raise ValueError(
+                    f"TokenizerConfig.{field} must be >= 1, got {getattr(self, field)}"
+                )
+
+    def quantizer_config(self) -> QuantizerConfig:
+        return QuantizerConfig(**{f.name: getattr(self, f.name) for f in fields(QuantizerConfig)})
+
+
+@dataclass
+class TokenizerOutput:
+    recon: Tensor  # [B, T, 22, 6]
+    vq_loss: Tensor  # 0-d
+    indices: list[Tensor]  # per scale [B, t_k] (continuous: latents [B, t_k, C])
+    f_hat: Tensor  # [B, T, C]
+    stats: dict[str, Tensor]
+
+
+def sinusoidal_positions(length: int, dim: int) -> Tensor:
+    """The fixed sine/cosine position table ``[length, dim]`` of "Attention is all you need"."""
+    position = torch.arange(length, dtype=torch.float32)[:, None]
+    frequency = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(1e4) / dim))
+    table = torch.zeros(length, dim)
+    table[:, 0::2] = torch.sin(position * frequency)
+    table[:, 1::2] = torch.cos(position * frequency)[:, : dim // 2]
+    return table
+
+
+class TransformerStack(nn.Module):
+    """Linear in -> + sine positions -> pre-norm Transformer layers -> LayerNorm -> bias-free Linear."""
+
+    def __init__(self, in_dim: int, num_layers: int, config: TokenizerConfig):
+        super().__init__()
+        width = config.width
+        self.proj = nn.Linear(in_dim, width)
+        table = sinusoidal_positions(config.window, width)
+        self.register_buffer("positions", table, persistent=False)
+        layer = nn.TransformerEncoderLayer(
+            width,
+            config.heads,
+            config.ffn_ratio * width,
+            config.dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.layers = nn.TransformerEncoder(
+            layer, num_layers, norm=nn.LayerNorm(width), enable_nested_tensor=False
+        )
+        self.out = nn.Linear(width, width, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.layers(self.proj(x) + self.positions))
+
+
+class MotionTokenizer(nn.Module):
+    def __init__(self, config: TokenizerConfig):
+        super().__init__()
+        self.config = config
+        pose_dim = config.num_joints * ROT6D
+        code_dim, width = config.code_dim, config.width
+        self.encoder = TransformerStack(pose_dim, config.enc_layers, config)
+        self.to_code = nn.Linear(width, code_dim)
+        self.quantizer = MultiScaleQuantizer(config.quantizer_config())
+        self.tracker_proj = None
+        if config.decoder_trackers:
+            self.tracker_proj = nn.Linear(config.tracker_joints * TRACKER_DIM, code_dim)
+        decoder_in = 2 * code_dim if config.decoder_trackers else code_dim
+        self.decoder = TransformerStack(decoder_in, config.dec_layers, config)
+        self.head = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, pose_dim))
+
+    def forward(self, motion: Tensor, trackers: Tensor | None = None) -> TokenizerOutput:
+        quantized = self.quantizer(self._latents(motion))
+        recon = self.decode(quantized.f_hat, trackers)
+        return TokenizerOutput(
+            recon, quantized.vq_loss, quantized.indices, quantized.f_hat, quantized.stats
+        )
+
+    def encode(self, motion: Tensor, trackers: Tensor | None = None) -> list[Tensor]:
+        """Per-scale indices ``[B, t_k]`` (continuous: latents ``[B, t_k, C]``).
+
+        ``trackers`` is accepted for symmetry with ``forward``; the encoder sees only the motion.
+        """
+        return self.quantizer.encode(self._latents(motion))
+
+    def decode(self, f_hat: Tensor, trackers: Tensor | None = None) -> Tensor:
+        """``f_hat [B, T, C]`` (and the window's ``trackers [B, T, J, 18]``) -> ``[B, T, 22, 6]``."""
+        x = f_hat
+        if self.tracker_proj is not None:
+            if trackers is None:
+                raise ValueError("decode: this decoder takes the trackers (decoder_trackers=True)")
+            self._check_window(trackers, (self.config.tracker_joints, TRACKER_DIM), "trackers")
+            x = torch.cat([f_hat, self.tracker_proj(trackers.flatten(2))], dim=-1)
+        pose = self.head(self.decoder(x))
+        return pose.unflatten(-1, (self.config.num_joints, ROT6D))
+
+    def indices_to_fhat(self, indices: list[Tensor]) -> Tensor:
+        return self.quantizer.indices_to_fhat(indices)
+
+    def next_scale_inputs(self, indices: list[Tensor]) -> Tensor:
+        return self.quantizer.next_scale_inputs(indices)
+
+    def logits_to_fhat(
+        self, logits: list[Tensor], mode: str = "argmax", tau: float = 1.0, **sampling
+    ) -> Tensor:
+        """See :meth:`MultiScaleQuantizer.logits_to_fhat` (``sampling``: temperature, top_k, ...)."""
+        return self.quantizer.logits_to_fhat(logits, mode, tau, **sampling)
+
+    def _latents(self, motion: Tensor) -> Tensor:
+        self._check_window(motion, (self.config.num_joints, ROT6D), "motion")
+        return self.to_code(self.encoder(motion.flatten(2)))
+
+    def _check_window(self, x: Tensor, trailing: tuple[int, int], name: str) -> None:
+        expected = (self.config.window, *trailing)
+        if x.ndim != 4 or tuple(x.shape[1:]) != expected:
+            shape = ", ".join(map(str, expected))
+            raise ValueError(f"MotionTokenizer: expected {name} [B, {shape}], got {tuple(x.shape)}")

@@ -1,0 +1,142 @@
+"""The TMT VQ-VAE: shapes, encode/decode consistency, gradients, tracker decoder, the S1 preset."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mmar.models import MotionTokenizer, TokenizerConfig
+from mmar.models.tokenizer import sinusoidal_positions
+
+SCHEDULES = [(5, 10, 20), (10, 20), (2, 5, 10, 20), (20,)]
+TINY = {
+    "width": 32,
+    "heads": 2,
+    "enc_layers": 1,
+    "dec_layers": 1,
+    "code_dim": 8,
+    "codebook_size": 16,
+}
+
+
+def make(**overrides) -> MotionTokenizer:
+    return MotionTokenizer(TokenizerConfig(**{**TINY, **overrides}))
+
+
+def window(batch: int = 2, joints: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.randn(batch, 20, 22, 6), torch.randn(batch, 20, joints, 18)
+
+
+@pytest.mark.parametrize("scales", SCHEDULES)
+@pytest.mark.parametrize("continuous", [False, True])
+def test_shapes(scales, continuous):
+    tokenizer = make(scales=scales, continuous=continuous, tracker_joints=4)
+    motion, trackers = window(joints=4)
+    out = tokenizer(motion, trackers)
+    assert out.recon.shape == motion.shape
+    assert out.f_hat.shape == (2, 20, 8) and out.vq_loss.shape == ()
+    assert [index.shape[:2] for index in out.indices] == [(2, t) for t in scales]
+    assert tokenizer.next_scale_inputs(out.indices).shape == (2, sum(scales) - scales[0], 8)
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_encode_then_indices_to_fhat_reproduce_the_forward_pass(continuous):
+    tokenizer = make(continuous=continuous).eval()
+    motion, trackers = window()
+    with torch.no_grad():
+        out = tokenizer(motion, trackers)
+        indices = tokenizer.encode(motion, trackers)
+        f_hat = tokenizer.indices_to_fhat(indices)
+        recon = tokenizer.decode(f_hat, trackers)
+    assert all(torch.equal(a, b) for a, b in zip(indices, out.indices, strict=True))
+    assert torch.equal(f_hat, out.f_hat)
+    assert torch.equal(recon, out.recon)
+
+
+@pytest.mark.parametrize("scales", SCHEDULES)
+@pytest.mark.parametrize("continuous", [False, True])
+def test_every_parameter_gets_a_gradient(scales, continuous):
+    tokenizer = make(scales=scales, continuous=continuous).train()
+    motion, trackers = window()
+    out = tokenizer(motion, trackers)
+    (F.smooth_l1_loss(out.recon, motion) + 0.25 * out.vq_loss).backward()
+    for name, parameter in tokenizer.named_parameters():
+        assert parameter.grad is not None and parameter.grad.abs().sum() > 0, name
+
+
+def test_continuous_variant_has_no_codebook():
+    tokenizer = make(continuous=True)
+    names = [name for name, _ in tokenizer.named_parameters()]
+    assert tokenizer.quantizer.codebook is None and not any("codebook" in n for n in names)
+    assert make().quantizer.codebook.weight.shape == (16, 8)
+    out = tokenizer(*window())
+    assert out.vq_loss == 0 and out.indices[0].shape == (2, 5, 8)
+
+
+def test_the_decoder_conditions_on_the_trackers_unless_disabled():
+    motion, trackers = window()
+    other = torch.randn_like(trackers)
+    with_trackers = make().eval()
+    f_hat = with_trackers.indices_to_fhat(with_trackers.encode(motion))
+    assert not torch.allclose(
+        with_trackers.decode(f_hat, trackers), with_trackers.decode(f_hat, other)
+    )
+    with pytest.raises(ValueError, match="takes the trackers"):
+        with_trackers.decode(f_hat)
+    without = make(decoder_trackers=False).eval()
+    assert without.tracker_proj is None and without.decoder.proj.in_features == 8
+    assert torch.equal(without.decode(f_hat, trackers), without.decode(f_hat))
+    assert without(motion).recon.shape == motion.shape
+
+
+def test_logits_to_fhat_delegates_with_sampling_options():
+    tokenizer = make()
+    logits = [torch.randn(1, t, 16) for t in tokenizer.config.scales]
+    seeded = [torch.Generator().manual_seed(0) for _ in range(2)]
+    draws = [tokenizer.logits_to_fhat(logits, mode="sample", generator=g, top_k=4) for g in seeded]
+    assert torch.equal(*draws)
+    argmax = [F.one_hot(x.argmax(-1), 16).float() for x in logits]
+    assert torch.equal(tokenizer.logits_to_fhat(argmax), tokenizer.logits_to_fhat(logits))
+
+
+def test_positions_are_sine_tables_and_break_time_symmetry():
+    table = sinusoidal_positions(20, 6)
+    assert torch.equal(table[0], torch.tensor([0.0, 1, 0, 1, 0, 1]))
+    torch.testing.assert_close(table[3, 2], torch.sin(torch.tensor(3 * 1e4 ** (-2 / 6))))
+    tokenizer = make().eval()
+    motion = torch.randn(1, 1, 22, 6).expand(1, 20, 22, 6)
+    latents = tokenizer.to_code(tokenizer.encoder(motion.flatten(2)))
+    assert not torch.allclose(latents[:, 0], latents[:, 1])  # equal frames, different positions
+
+
+def test_config_round_trips_through_a_dict():
+    tokenizer = make(scales=(10, 20), distance="l2")
+    config = TokenizerConfig(**asdict(tokenizer.config))
+    assert config == tokenizer.config and config.quantizer_config().scales == (10, 20)
+    restored = MotionTokenizer(config)
+    restored.load_state_dict(tokenizer.state_dict())
+    motion, trackers = window()
+    assert torch.equal(
+        restored.eval()(motion, trackers).recon, tokenizer.eval()(motion, trackers).recon
+    )
+
+
+def test_bad_configs_and_inputs_are_named():
+    with pytest.raises(ValueError, match="finest scale must be the window 20"):
+        TokenizerConfig(scales=(5, 10))
+    with pytest.raises(ValueError, match="multiple of heads"):
+        TokenizerConfig(width=30, heads=4)
+    tokenizer = make()
+    with pytest.raises(ValueError, match=r"expected motion \[B, 20, 22, 6\]"):
+        tokenizer.encode(torch.zeros(1, 20, 132))
+    with pytest.raises(ValueError, match=r"expected trackers \[B, 20, 3, 18\]"):
+        tokenizer(*window(joints=4))
+
+
+def test_s1_preset_matches_the_published_parameter_count():
+    # DESIGN.md §7: the tokenizer has 26.4 M parameters (width 512, 4 + 4 layers, 1024 x 64, J = 3).
+    count = sum(p.numel() for p in MotionTokenizer(TokenizerConfig()).parameters())
+    assert abs(count - 26.4e6) / 26.4e6 < 0.005
