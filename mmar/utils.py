@@ -28,6 +28,9 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
     )
     os.close(fd)
     tmp_path = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp_path.chmod(0o666 & ~umask)  # mkstemp makes files owner-only; keep the usual permissions
     try:
         yield tmp_path
         os.replace(tmp_path, path)
