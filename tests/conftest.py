@@ -38,6 +38,15 @@ def reference_dir(shared_dir: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def cmu_dir(shared_dir: Path) -> Path:
+    """The shared CMU BVH clips (../shared/mocap/cmu)."""
+    folder = shared_dir / "mocap" / "cmu"
+    if not folder.is_dir():
+        pytest.skip(f"{folder} (CMU BVH clips) not found")
+    return folder
+
+
+@pytest.fixture(scope="session")
 def skeleton() -> Skeleton:
     return Skeleton.smplh_male()
 

@@ -49,6 +49,7 @@ from mmar.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, SMPL_MALE_REST
 from mmar.data.amass import SequenceError, save_sequence
 
 CMU_UNIT_M = 0.056444  # metres per unit of the CMU "MotionBuilder-friendly" BVH conversion
+IMPORT_VERSION = 1  # bump when import_bvh writes other motion: cached imports are keyed on it
 CMU_MAP: Mapping[str, str | None] = MappingProxyType(
     {
         "pelvis": "Hips", "left_hip": "LeftUpLeg", "right_hip": "RightUpLeg", "spine1": "Spine",

@@ -1,4 +1,4 @@
-"""Where a data config's raw files come from: AMASS on disk, or a set mmar writes itself.
+"""Where a data config's raw files come from: AMASS on disk, BVH mocap, or a set mmar writes itself.
 
 Every source ends as AMASS-format npz files under a root plus split lists of root-relative paths,
 so preparation has a single code path for real and generated motion.
@@ -6,11 +6,15 @@ so preparation has a single code path for real and generated motion.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mmar.data.amass import SequenceError
 from mmar.data.protocols import (
     ProtocolError,
     SplitLists,
@@ -18,7 +22,9 @@ from mmar.data.protocols import (
     read_protocol,
     validate_splits,
 )
-from mmar.utils import stable_hash
+from mmar.utils import atomic_write, stable_hash, write_json
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -71,7 +77,135 @@ def _synthetic(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
     return ResolvedSource(root, folder_lists(root), "synthetic")
 
 
-SOURCES = {"amass": _amass, "folder": _folder, "synthetic": _synthetic}
+BVH_SUBSET = "CMU_bvh"  # the imported clips' folder under the root, in place of an AMASS subset
+
+
+def _cmu(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
+    """The BVH clips under ``data.bvh_dir`` (recursive) imported onto SMPL and split by clip.
+
+    The import goes to ``raw/bvh-<hash>``, keyed on every file's name, size and mtime and on the
+    import options, so an unchanged folder is imported once. A clip that cannot be imported is
+    logged with its file and reason and left out. ``<root>/splits`` records the lists returned;
+    configs differing only in their split share a root, so the lists come from memory, not disk.
+    """
+    from mmar.data import bvh
+
+    if not data.get("bvh_dir"):
+        raise ProtocolError("data.bvh_dir is not set: a folder of BVH files (../shared/mocap/cmu)")
+    folder = Path(data["bvh_dir"]).expanduser().resolve()
+    if not folder.is_dir():
+        raise ProtocolError(f"data.bvh_dir={folder}: no such directory")
+    files = sorted(p for p in folder.rglob("*") if p.suffix.lower() == ".bvh" and p.is_file())
+    if not files:
+        raise ProtocolError(f"data.bvh_dir={folder}: no .bvh files (searched recursively)")
+    joint_map = data.get("joint_map")
+    options = {
+        "fps": data.get("bvh_fps"),
+        "joint_map": dict(bvh.read_joint_map(joint_map) if joint_map else bvh.CMU_MAP),
+        "scale": float(data.get("bvh_scale", bvh.CMU_UNIT_M)),
+        "calibration": data.get("bvh_calibration", 0),
+        "floor": bool(data.get("floor", True)),
+    }
+    stats = [(p.relative_to(folder).as_posix(), *_stat(p)) for p in files]
+    key = {"files": stats, "options": options, "version": bvh.IMPORT_VERSION}
+    root = cache / "raw" / f"bvh-{stable_hash(key, 10)}"
+    clips = _import_clips(folder, files, root, options)
+    splits = {
+        split: [f"{BVH_SUBSET}/{name}_poses.npz" for name in sorted(clips) if name in chosen]
+        for split, chosen in _split_clips(sorted(clips), data, folder).items()
+    }
+    for split, names in splits.items():
+        path, text = root / "splits" / f"{split}.txt", "".join(f"{n}\n" for n in names)
+        if not path.is_file() or path.read_text() != text:
+            with atomic_write(path) as tmp:
+                tmp.write_text(text)
+    return ResolvedSource(root, validate_splits(SplitLists(splits), {}, str(root)), "cmu")
+
+
+def _stat(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def _import_clips(
+    folder: Path, files: list[Path], root: Path, options: dict[str, Any]
+) -> dict[str, str]:
+    """Import the clips not yet imported; ``{clip name: BVH file}`` of those in ``root``.
+
+    ``root/import.json`` remembers the clips whose content could not be imported, so a re-run
+    neither imports nor parses anything; their failures are logged again on every run.
+    """
+    from mmar.data import bvh
+
+    record_path = root / "import.json"
+    previous = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    known = previous.get("failures", {})
+    clips: dict[str, str] = {}
+    owner: dict[str, str] = {}
+    failures: dict[str, str] = {}
+    for path in files:
+        rel, name = path.relative_to(folder).as_posix(), path.stem
+        out = root / BVH_SUBSET / f"{name}_poses.npz"
+        try:
+            if name in owner:
+                raise SequenceError(path, f"clip name {name!r} taken by {owner[name]}: rename one")
+            owner[name] = rel
+            if rel in known:
+                raise SequenceError(path, known[rel])
+            if not out.is_file():
+                bvh.import_bvh(path, out, **options)
+        except SequenceError as err:  # the file's content: the same on every run
+            failures[rel] = err.problem
+            log.warning("skipped %s: %s", path, err.problem)
+            continue
+        except Exception as err:  # e.g. unreadable now: retried on the next run
+            log.warning("skipped %s: %s: %s", path, type(err).__name__, err)
+            continue
+        clips[name] = rel
+    record = {"bvh_dir": str(folder), "clips": clips, "failures": failures, **options}
+    if record != previous:
+        log.info("imported %d of %d BVH clips of %s into %s", len(clips), len(files), folder, root)
+        write_json(record_path, record)
+    return clips
+
+
+def _split_clips(names: list[str], data: Mapping[str, Any], folder: Path) -> dict[str, set[str]]:
+    """``data.test_clips``, else the ``test_fraction`` of clips whose names hash lowest.
+
+    Hashing the name makes a clip's split independent of the folder, the order and the other
+    clips' presence (up to the count); at least one clip lands on each side.
+    """
+    if len(names) < 2:
+        raise ProtocolError(
+            f"data.bvh_dir={folder}: {len(names)} clip(s) imported; a protocol needs two or more "
+            f"(one to train on, one to test)"
+        )
+    if data.get("test_clips") is not None:
+        numbers = [name for name in data["test_clips"] if not isinstance(name, str)]
+        if numbers:
+            raise ProtocolError(
+                f"data.test_clips: {numbers[0]!r} is not a clip name; YAML and Hydra read 16_27 as "
+                f"the number 1627, so quote the names: data.test_clips='[\"16_27\"]'"
+            )
+        test = set(data["test_clips"])
+        unknown = sorted(test - set(names))
+        if unknown:
+            raise ProtocolError(
+                f"data.test_clips: {unknown} not among the imported clips ({', '.join(names)})"
+            )
+        if not test or test == set(names):
+            raise ProtocolError("data.test_clips must leave at least one clip on each side")
+    else:
+        fraction = float(data.get("test_fraction", 0.3))
+        if not 0 < fraction < 1:
+            raise ProtocolError(f"data.test_fraction={fraction}: must be between 0 and 1")
+        count = min(len(names) - 1, max(1, round(fraction * len(names))))
+        ranked = sorted(names, key=lambda n: hashlib.sha256(n.encode()).hexdigest())
+        test = set(ranked[:count])
+    return {"train": set(names) - test, "test": test}
+
+
+SOURCES = {"amass": _amass, "folder": _folder, "synthetic": _synthetic, "cmu": _cmu}
 
 
 def resolve_source(data: Mapping[str, Any], cache: Path) -> ResolvedSource:

@@ -215,19 +215,11 @@ def test_bad_joint_maps(tmp_path, content, line, words):
 
 
 @pytest.fixture(scope="module")
-def cmu(shared_dir):
-    folder = shared_dir / "mocap" / "cmu"
-    if not folder.is_dir():
-        pytest.skip(f"{folder} (CMU BVH clips) not found")
-    return folder
-
-
-@pytest.fixture(scope="module")
-def imported(cmu, tmp_path_factory):
+def imported(cmu_dir, tmp_path_factory):
     """Every clip at 120 Hz, the walk and the run also at 60 Hz, through the CLI."""
     out = tmp_path_factory.mktemp("imported")
-    assert bvh.cli([str(cmu), "--out", str(out / "120")]) == 0
-    assert bvh.cli([str(cmu / "16_27.bvh"), str(cmu / "09_01.bvh"), "--out", str(out / "60"),
+    assert bvh.cli([str(cmu_dir), "--out", str(out / "120")]) == 0
+    assert bvh.cli([str(cmu_dir / "16_27.bvh"), str(cmu_dir / "09_01.bvh"), "--out", str(out / "60"),
                     "--fps", "60"]) == 0  # fmt: skip
     return out
 
@@ -238,8 +230,8 @@ def _posed(path, skeleton):
     return skeleton.forward_kinematics(local, torch.from_numpy(sequence.trans))[1].numpy()
 
 
-def test_frame_counts_and_format(cmu, imported):
-    clips = sorted(cmu.glob("*.bvh"))
+def test_frame_counts_and_format(cmu_dir, imported):
+    clips = sorted(cmu_dir.glob("*.bvh"))
     assert len(clips) == 7
     for clip in clips:
         frames = len(read_bvh(clip).motion)
@@ -269,8 +261,8 @@ LINES = [("right_hip", "left_hip", "RightUpLeg", "LeftUpLeg"),
          ("right_shoulder", "left_shoulder", "RightArm", "LeftArm")]  # fmt: skip
 
 
-def test_bones_keep_smpl_lengths_and_source_directions(cmu, imported, skeleton):
-    for clip in sorted(cmu.glob("*.bvh")):
+def test_bones_keep_smpl_lengths_and_source_directions(cmu_dir, imported, skeleton):
+    for clip in sorted(cmu_dir.glob("*.bvh")):
         smpl = _posed(imported / "120" / f"{clip.stem}_poses.npz", skeleton)
         lengths = np.linalg.norm(smpl[:, 1:] - smpl[:, list(PARENTS[1:])], axis=-1)
         np.testing.assert_allclose(
@@ -310,7 +302,7 @@ def test_walking_and_running_speeds_and_direction(imported, skeleton):
     assert walk_cos.mean() > 0.9 and walk_cos.min() > 0.7 and run_cos.mean() > 0.95
 
 
-def test_walk_is_upright_with_feet_near_the_floor(cmu, imported, skeleton, tmp_path):
+def test_walk_is_upright_with_feet_near_the_floor(cmu_dir, imported, skeleton, tmp_path):
     # Measured: head 0.62-0.63 m above the pelvis; lowest foot joint per frame 0.051-0.092 m
     # (SMPL's legs are 2 cm shorter than the subject's and its joints sit above the soles).
     joints = _posed(imported / "120" / "16_27_poses.npz", skeleton)
@@ -318,17 +310,17 @@ def test_walk_is_upright_with_feet_near_the_floor(cmu, imported, skeleton, tmp_p
     assert (joints[:, JOINT_INDEX["head"], 2] - joints[:, 0, 2] > 0.45).all()
     assert (feet > -0.05).all() and (feet < 0.15).all()
     floored = tmp_path / "floored.npz"
-    bvh.import_bvh(cmu / "16_27.bvh", floored, floor=True)
+    bvh.import_bvh(cmu_dir / "16_27.bvh", floored, floor=True)
     lowered = _posed(floored, skeleton)
     np.testing.assert_allclose(lowered[..., :2], joints[..., :2], atol=1e-12)
     assert abs(lowered[:, bvh.FEET, 2].min()) < 1e-9
     assert lowered[:, bvh.FEET, 2].min(axis=1).max() < 0.06
 
 
-def test_batch_reports_failures_and_goes_on(cmu, tmp_path, capsys):
+def test_batch_reports_failures_and_goes_on(cmu_dir, tmp_path, capsys):
     folder = tmp_path / "in"
     (folder / "sub").mkdir(parents=True)
-    shutil.copy(cmu / "09_01.bvh", folder / "sub" / "run.bvh")
+    shutil.copy(cmu_dir / "09_01.bvh", folder / "sub" / "run.bvh")
     (folder / "broken.bvh").write_text(BROKEN["motion truncated"][0](TINY))
     assert bvh.cli([str(folder), "--out", str(tmp_path / "out")]) == 1
     captured = capsys.readouterr()
