@@ -22,6 +22,9 @@ from mmar.utils import write_json
 
 BENCHMARKS = {
     "prepare": "mmar.bench.prepare",
+    "evaluate": "mmar.bench.evaluate",
+    "tokenizer": "mmar.bench.tokenizer",
+    "generator": "mmar.bench.generator",
 }
 
 
