@@ -154,11 +154,12 @@ class Skeleton:
             raise ValueError(
                 f"local_rotmats must be [..., 22, 3, 3], got {tuple(local_rotmats.shape)}"
             )
-        offsets = self.offsets.to(local_rotmats)
-        global_rot = [local_rotmats[..., 0, :, :]]
-        positions = [offsets[0] + trans.to(local_rotmats)]
+        offsets = self.offsets.to(local_rotmats).unsqueeze(-1).unbind(0)
+        local = local_rotmats.unbind(-3)  # one split instead of 22 strided views (half the backward)
+        global_rot = [local[0]]
+        positions = [offsets[0].squeeze(-1) + trans.to(local_rotmats)]
         for j in range(1, NUM_JOINTS):
             p = PARENTS[j]
-            global_rot.append(global_rot[p] @ local_rotmats[..., j, :, :])
-            positions.append(positions[p] + (global_rot[p] @ offsets[j].unsqueeze(-1)).squeeze(-1))
+            global_rot.append(global_rot[p] @ local[j])
+            positions.append(positions[p] + (global_rot[p] @ offsets[j]).squeeze(-1))
         return torch.stack(global_rot, dim=-3), torch.stack(positions, dim=-2)
