@@ -1,7 +1,8 @@
 """Where a data config's raw files come from: AMASS on disk, BVH mocap, or a set mmar writes itself.
 
 Every source ends as AMASS-format npz files under a root plus split lists of root-relative paths,
-so preparation has a single code path for real and generated motion.
+so preparation has a single code path for real and generated motion. The device sources (``gorp``,
+``gorp_sim``: :mod:`mmar.data.gorp`) end as device recordings with the reader that calibrates them.
 """
 
 from __future__ import annotations
@@ -29,9 +30,13 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ResolvedSource:
+    """Files under ``root`` named by ``lists``; ``reader`` turns one into features (None: an AMASS
+    motion file; device sources give a :class:`mmar.data.calibration.DeviceReader`)."""
+
     root: Path
     lists: SplitLists
     protocol: str
+    reader: Any = None
 
 
 def _amass(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
@@ -69,10 +74,13 @@ def _folder(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
 
 
 def _synthetic(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
-    from mmar.data.synthetic import SyntheticConfig, write_synthetic_amass
+    from dataclasses import asdict
+
+    from mmar.data.synthetic import GENERATOR_VERSION, SyntheticConfig, write_synthetic_amass
 
     config = SyntheticConfig(**dict(data["synthetic"]))
-    root = cache / "raw" / f"synthetic-{stable_hash(dict(data['synthetic']), 10)}"
+    key = {"config": asdict(config), "generator": GENERATOR_VERSION}
+    root = cache / "raw" / f"synthetic-{stable_hash(key, 10)}"
     write_synthetic_amass(root, config)
     return ResolvedSource(root, folder_lists(root), "synthetic")
 
@@ -205,7 +213,22 @@ def _split_clips(names: list[str], data: Mapping[str, Any], folder: Path) -> dic
     return {"train": set(names) - test, "test": test}
 
 
-SOURCES = {"amass": _amass, "folder": _folder, "synthetic": _synthetic, "cmu": _cmu}
+def _gorp(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
+    from mmar.data.gorp import gorp_source
+
+    return gorp_source(data, cache)
+
+
+def _gorp_sim(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
+    from mmar.data.gorp import gorp_sim_source
+
+    return gorp_sim_source(data, cache)
+
+
+SOURCES = {
+    "amass": _amass, "folder": _folder, "synthetic": _synthetic, "cmu": _cmu,
+    "gorp": _gorp, "gorp_sim": _gorp_sim,
+}  # fmt: skip
 
 
 def resolve_source(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
