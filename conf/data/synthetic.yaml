@@ -4,6 +4,7 @@ name: synthetic
 source: synthetic
 protocol: synthetic
 tracked_joints: [15, 20, 21]   # head, left wrist, right wrist
+tracker_dim: 18                # values per tracker (device sources: 19, the mask appended)
 synthetic:
   subjects: 8
   takes_per_subject: 8

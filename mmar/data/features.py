@@ -8,6 +8,9 @@ rotations and world positions; frame 0 is dropped everywhere because it has no v
   position, p_t - p_{t-1}]`` (a per-frame difference, not multiplied by fps);
 - ``positions`` ``[T-1, 22, 3]`` world joints, ``head`` ``[T-1, 4, 4]`` the head's world transform,
   ``aa`` ``[T-1, 22, 3]`` the stored axis-angle (kept raw: the AGRoL MPJRE wraps it component-wise).
+
+Device-tracked sequences (:mod:`mmar.data.device`) add ``tracker_mask`` ``[T-1, J]``: 1 where the
+tracker was observed, 0 where it was filled in (held or interpolated).
 """
 
 from __future__ import annotations
@@ -27,23 +30,31 @@ HEAD = 15
 
 @dataclass
 class MotionFeatures:
-    """The per-frame arrays of one sequence (float32 numpy, same length ``T``)."""
+    """The per-frame arrays of one sequence (float32 numpy, same length ``T``).
+
+    ``tracker_mask`` is present only for device-tracked sequences; :meth:`field_names` lists the
+    fields every sequence has, :meth:`arrays` also holds the mask when there is one.
+    """
 
     targets: np.ndarray
     trackers: np.ndarray
     positions: np.ndarray
     head: np.ndarray
     aa: np.ndarray
+    tracker_mask: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.targets)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
+        return tuple(f.name for f in fields(cls) if f.name != "tracker_mask")
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name) for name in self.field_names()}
+        out = {name: getattr(self, name) for name in self.field_names()}
+        if self.tracker_mask is not None:
+            out["tracker_mask"] = self.tracker_mask
+        return out
 
 
 def tracker_features(global_rot: Tensor, positions: Tensor) -> Tensor:

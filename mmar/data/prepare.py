@@ -25,7 +25,7 @@ import numpy as np
 
 from mmar.body.skeleton import Skeleton
 from mmar.data.amass import SequenceError, load_sequence
-from mmar.data.features import compute_features
+from mmar.data.features import MotionFeatures, compute_features
 from mmar.data.sources import ResolvedSource, resolve_source
 from mmar.data.store import MANIFEST, STORE_VERSION, MotionStore, write_split
 from mmar.paths import cache_dir as default_cache_dir
@@ -61,7 +61,18 @@ def _init_worker() -> None:
     torch.set_num_threads(1)  # one process per core; intra-op threads would only contend
 
 
-def process(task: Task, rest_joints: list, tracked: tuple[int, ...]) -> dict[str, Any]:
+def read_amass(
+    path: Path, data: bytes, skeleton: Skeleton, tracked: tuple[int, ...]
+) -> tuple[MotionFeatures, dict[str, Any]]:
+    """The reader of AMASS-format motion files (a source's ``reader`` replaces it)."""
+    seq = load_sequence(path, data).at_60fps()
+    features = compute_features(seq.poses, seq.trans, skeleton, tracked)
+    return features, {"source_fps": seq.source_fps, "stride": seq.stride}
+
+
+def process(
+    task: Task, rest_joints: list, tracked: tuple[int, ...], reader: Any = None
+) -> dict[str, Any]:
     """Prepare one sequence into its part file; return its record (or the failure)."""
     import torch
 
@@ -71,12 +82,11 @@ def process(task: Task, rest_joints: list, tracked: tuple[int, ...]) -> dict[str
             raise SequenceError(path, "listed in the split but not found")
         stat = _stat(path)
         data = path.read_bytes()
-        seq = load_sequence(path, data).at_60fps()
         skeleton = Skeleton(torch.tensor(rest_joints, dtype=torch.float64))
-        features = compute_features(seq.poses, seq.trans, skeleton, tracked)
+        features, info = (reader or read_amass)(path, data, skeleton, tracked)
         meta = {
             "name": task.name, **stat, "sha256": hashlib.sha256(data).hexdigest(),
-            "frames": len(features), "source_fps": seq.source_fps, "stride": seq.stride,
+            "frames": len(features), **info,
         }  # fmt: skip
         with atomic_write(task.part) as tmp, open(tmp, "wb") as handle:
             np.savez(handle, meta=np.array(json.dumps(meta)), **features.arrays())
@@ -108,6 +118,8 @@ def store_path(
         "tracked": list(data["tracked_joints"]), "skeleton": skeleton.fingerprint(),
         "features": FEATURE_VERSION,
     }  # fmt: skip
+    if source.reader is not None:
+        key["reader"] = source.reader.key
     return cache / "stores" / f"{data['name']}-{stable_hash(key, 12)}"
 
 
@@ -157,7 +169,7 @@ def prepare(
             else:
                 tasks.append(Task(split, name, str(src), str(part)))
 
-    done.update(_run(tasks, skeleton, tracked, workers, progress))
+    done.update(_run(tasks, skeleton, tracked, workers, progress, source.reader))
     failures = [r for r in done.values() if not r["ok"]]
     for failure in failures:
         log.warning("skipped %s: %s", failure["file"], failure["error"])
@@ -192,7 +204,7 @@ def _load_part(path: Path) -> dict[str, np.ndarray]:
 
 
 def _run(
-    tasks: list[Task], skeleton: Skeleton, tracked, workers: int | None, progress: bool
+    tasks: list[Task], skeleton: Skeleton, tracked, workers: int | None, progress: bool, reader=None
 ) -> dict:
     """Run the tasks over a process pool, with a progress bar; returns records keyed by (split, name)."""
     results: dict = {}
@@ -207,12 +219,12 @@ def _run(
         if workers == 1:
             _init_worker()
             for task in tasks:
-                results[(task.split, task.name)] = process(task, rest, tracked)
+                results[(task.split, task.name)] = process(task, rest, tracked, reader)
                 bar.advance(job)
             return results
         context = get_context("spawn")  # fork after torch has started threads can deadlock
         with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
-            futures = {pool.submit(process, task, rest, tracked): task for task in tasks}
+            futures = {pool.submit(process, task, rest, tracked, reader): task for task in tasks}
             for future in as_completed(futures):
                 task = futures[future]
                 results[(task.split, task.name)] = future.result()

@@ -38,6 +38,7 @@ class SACConfig:
     scales: tuple[int, ...] = (5, 10, 20)
     mode: str = "latent"
     cond_dropout: float = 0.1
+    tracker_dim: int = TRACKER_DIM  # values per tracker: 18, or 19 with a device validity mask
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(t) for t in self.scales)
@@ -99,7 +100,7 @@ class ScaleAwareControl(nn.Module):
     def __init__(self, config: SACConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = TrackerEncoder(config.tracker_joints * TRACKER_DIM, config.width)
+        self.encoder = TrackerEncoder(config.tracker_joints * config.tracker_dim, config.width)
         self.start = nn.Parameter(torch.zeros(config.width))
         self.align = ScaleAlign(config.scales) if config.mode != "none" else None
 
@@ -125,7 +126,7 @@ class ScaleAwareControl(nn.Module):
         return Control(tokens=tokens, cond=self.start + tokens.mean(dim=1))
 
     def _flatten(self, trackers: Tensor) -> Tensor:
-        expected = (self.config.window, self.config.tracker_joints, TRACKER_DIM)
+        expected = (self.config.window, self.config.tracker_joints, self.config.tracker_dim)
         if trackers.ndim != 4 or tuple(trackers.shape[1:]) != expected:
             raise ValueError(
                 f"ScaleAwareControl: trackers must be [B, {', '.join(map(str, expected))}], "

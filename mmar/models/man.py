@@ -48,6 +48,7 @@ class MANConfig:
     code_dim: int = 64
     scales: tuple[int, ...] = (5, 10, 20)
     tracker_joints: int = 3
+    tracker_dim: int = 18  # values per tracker: 18, or 19 with a device validity mask
     mlp_ratio: float = 4.0
     cond_dropout: float = 0.1
     adaln_gamma: float = 1e-3  # the release's `alng`: gate rows start near zero (AdaLN-zero)
@@ -199,7 +200,7 @@ class MotionAutoregressiveNetwork(nn.Module):
         super().__init__()
         self.config = c = config
         self.sac = ScaleAwareControl(
-            SACConfig(c.tracker_joints, c.width, c.scales, c.sac, c.cond_dropout)
+            SACConfig(c.tracker_joints, c.width, c.scales, c.sac, c.cond_dropout, c.tracker_dim)
         )
         self.start_pos = nn.Parameter(torch.zeros(c.num_start, c.width))
         self.input_proj = nn.Linear(c.code_dim, c.width)

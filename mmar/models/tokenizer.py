@@ -35,6 +35,7 @@ class TokenizerConfig(QuantizerConfig):
 
     num_joints: int = 22
     tracker_joints: int = 3  # J: 3 (S1/S3) or 4 (S2)
+    tracker_dim: int = TRACKER_DIM  # values per tracker: 18, or 19 with a device validity mask
     window: int = 20
     width: int = 512
     heads: int = 4
@@ -55,7 +56,9 @@ class TokenizerConfig(QuantizerConfig):
             raise ValueError(
                 f"TokenizerConfig: width {self.width} must be a multiple of heads {self.heads}"
             )
-        for field in ("num_joints", "tracker_joints", "enc_layers", "dec_layers", "ffn_ratio"):
+        for field in (
+            "num_joints", "tracker_joints", "tracker_dim", "enc_layers", "dec_layers", "ffn_ratio",
+        ):  # fmt: skip
             if getattr(self, field) < 1:
                 raise ValueError(
                     f"TokenizerConfig.{field} must be >= 1, got {getattr(self, field)}"
@@ -122,7 +125,7 @@ class MotionTokenizer(nn.Module):
         self.quantizer = MultiScaleQuantizer(config.quantizer_config())
         self.tracker_proj = None
         if config.decoder_trackers:
-            self.tracker_proj = nn.Linear(config.tracker_joints * TRACKER_DIM, code_dim)
+            self.tracker_proj = nn.Linear(config.tracker_joints * config.tracker_dim, code_dim)
         decoder_in = 2 * code_dim if config.decoder_trackers else code_dim
         self.decoder = TransformerStack(decoder_in, config.dec_layers, config)
         self.head = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, pose_dim))
@@ -147,7 +150,9 @@ class MotionTokenizer(nn.Module):
         if self.tracker_proj is not None:
             if trackers is None:
                 raise ValueError("decode: this decoder takes the trackers (decoder_trackers=True)")
-            self._check_window(trackers, (self.config.tracker_joints, TRACKER_DIM), "trackers")
+            self._check_window(
+                trackers, (self.config.tracker_joints, self.config.tracker_dim), "trackers"
+            )
             x = torch.cat([f_hat, self.tracker_proj(trackers.flatten(2))], dim=-1)
         pose = self.head(self.decoder(x))
         return pose.unflatten(-1, (self.config.num_joints, ROT6D))
