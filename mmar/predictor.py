@@ -1,0 +1,143 @@
+"""The MotionMAR predictor: trackers of a window -> MAN's token pyramid -> the tokenizer's decoder.
+
+``MotionMARPredictor(tokenizer, man, decoding)`` is an online-protocol predictor
+(:mod:`mmar.eval.protocol`): ``predictor(trackers [N, 20, J, 18]) -> [N, 20, 22, 6]``. Each window is
+generated scale by scale with MAN's KV cache, then ``f_hat`` and the window's trackers go through
+the frozen decoder. The pipeline evaluates with it, and the refiner stage makes its training inputs
+with it (DESIGN.md §7: frozen MAN and decoder in eval mode, test decoding settings).
+
+:class:`Decoding` holds the decoding settings of ``conf/train.yaml`` ``generator.decoding``; the
+release decodes S1 softly with ``tau = 2.75`` and no guidance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import Tensor, nn
+
+from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
+from mmar.models.quantizer import DECODE_MODES
+from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
+
+# MAN fields that must equal the tokenizer's (MANConfig name -> TokenizerConfig name).
+SHARED_FIELDS = {
+    "vocab_size": "codebook_size",
+    "code_dim": "code_dim",
+    "scales": "scales",
+    "tracker_joints": "tracker_joints",
+    "tracker_dim": "tracker_dim",
+    "continuous": "continuous",
+}
+
+
+@dataclass(frozen=True)
+class Decoding:
+    """How MAN's outputs become codes: ``mode`` argmax | sample | soft (see the quantiser).
+
+    ``tau`` is the soft-decoding temperature, ``temperature``/``top_k``/``top_p`` shape sampling
+    (``top_k`` also masks soft decoding), ``guidance`` is the classifier-free scale (1: none).
+    """
+
+    mode: str = "soft"
+    tau: float = 2.75
+    temperature: float = 1.0
+    top_k: int = 0
+    top_p: float = 1.0
+    guidance: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in DECODE_MODES:
+            raise ValueError(f"decoding.mode must be one of {DECODE_MODES}, got {self.mode!r}")
+        if self.tau <= 0 or self.temperature <= 0 or self.top_k < 0 or not 0 < self.top_p <= 1:
+            raise ValueError(
+                "decoding: need tau > 0, temperature > 0, top_k >= 0 and 0 < top_p <= 1, got "
+                f"tau={self.tau}, temperature={self.temperature}, top_k={self.top_k}, "
+                f"top_p={self.top_p}"
+            )
+
+    @classmethod
+    def of(cls, decoding: Mapping | Decoding | None) -> Decoding:
+        """From a config section; unknown keys are an error (a typo would silently do nothing)."""
+        if decoding is None or isinstance(decoding, Decoding):
+            return decoding or cls()
+        unknown = set(decoding) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(
+                f"decoding: unknown keys {sorted(unknown)}; known: {[f.name for f in fields(cls)]}"
+            )
+        return cls(**decoding)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def check_compatible(tokenizer: TokenizerConfig, man: MANConfig) -> None:
+    """MAN predicts the tokenizer's tokens: codebook, code size, scales and trackers must agree."""
+    mismatched = [
+        f"{man_field}={getattr(man, man_field)} but the tokenizer's {tok_field} is "
+        f"{getattr(tokenizer, tok_field)}"
+        for man_field, tok_field in SHARED_FIELDS.items()
+        if getattr(man, man_field) != getattr(tokenizer, tok_field)
+    ]
+    if mismatched:
+        raise ValueError(f"the MAN config does not fit the tokenizer: {'; '.join(mismatched)}")
+
+
+class MotionMARPredictor(nn.Module):
+    """``trackers [N, 20, J, 18] -> [N, 20, 22, 6]`` through MAN and the tokenizer's decoder.
+
+    The wrapped networks must be in eval mode when it runs (drop-path, condition dropout and the
+    decoder's dropout have no place at inference), and ``train()`` keeps them there, so a refiner
+    stage may hold the predictor as a submodule. Construction changes neither their mode nor
+    ``requires_grad``: the generator stage wraps its live MAN to validate it.
+    ``load_predictor`` (:mod:`mmar.stages.generator`) builds one from frozen model files. ``seed``
+    fixes the draws of ``mode="sample"``: the generator is created on the first call's device and
+    advances from call to call, so a run is reproducible as a whole.
+    """
+
+    def __init__(
+        self,
+        tokenizer: MotionTokenizer,
+        man: MotionAutoregressiveNetwork,
+        decoding: Mapping | Decoding | None = None,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__()
+        check_compatible(tokenizer.config, man.config)
+        self.tokenizer, self.man = tokenizer, man
+        self.decoding = Decoding.of(decoding)
+        self.seed = seed
+        self._generator: torch.Generator | None = None
+
+    def train(self, mode: bool = True) -> MotionMARPredictor:
+        return super().train(False)
+
+    def _draws(self, device: torch.device) -> torch.Generator | None:
+        if self.seed is None or self.decoding.mode != "sample":
+            return None
+        if self._generator is None or self._generator.device != device:
+            self._generator = torch.Generator(device).manual_seed(self.seed)
+        return self._generator
+
+    @torch.no_grad()
+    def generate(self, trackers: Tensor) -> Tensor:
+        """``f_hat [N, 20, C]`` generated from ``trackers [N, 20, J, 18]`` (KV cache on)."""
+        training = [name for name in ("tokenizer", "man") if getattr(self, name).training]
+        if training:
+            raise RuntimeError(
+                f"MotionMARPredictor: the {' and '.join(training)} is in training mode; "
+                "call .eval() first (dropout and drop-path would corrupt the prediction)"
+            )
+        d = self.decoding
+        return self.man.generate(
+            trackers, self.tokenizer.quantizer, mode=d.mode, tau=d.tau,
+            temperature=d.temperature, top_k=d.top_k, top_p=d.top_p, guidance=d.guidance,
+            generator=self._draws(trackers.device),
+        )  # fmt: skip
+
+    @torch.no_grad()
+    def forward(self, trackers: Tensor) -> Tensor:
+        return self.tokenizer.decode(self.generate(trackers), trackers)
