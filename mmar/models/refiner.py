@@ -1,0 +1,109 @@
+"""Motion Refinement Network (MRN, DESIGN.md §7): a GRU that corrects a decoded motion sequence.
+
+``theta [B, T, 22, 6]`` (the 6D rotations the tokenizer decoded, one frame per online window) is
+flattened to ``[B, T, 132]`` and run through a ``layers``-deep GRU (dropout between layers) and a
+Linear back to 132 values; the output is ``theta + delta``. The Linear starts at xavier gain 0.01
+with a zero bias, so an untrained MRN passes its input through almost unchanged and training
+begins from the decoded motion rather than from noise.
+
+``hidden`` is the GRU's total width: 512 is 256 per direction for the released bidirectional
+network (1.85 M parameters) and 512 for the unidirectional one. ``bidirectional=False`` is the
+``causal_gru`` ablation: each output frame then depends only on the frames up to it, and
+:meth:`MotionRefiner.step` runs it one frame at a time (live streaming) with the same result as
+the full pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import Tensor, nn
+
+ROT6D = 6
+OUTPUT_GAIN = 0.01  # xavier gain of the output Linear: the correction starts small
+
+
+@dataclass
+class RefinerConfig:
+    hidden: int = 512  # total over directions
+    layers: int = 2
+    bidirectional: bool = True
+    dropout: float = 0.1  # between GRU layers (none after the last)
+    num_joints: int = 22
+
+    def __post_init__(self) -> None:
+        if self.hidden < 1 or self.layers < 1 or self.num_joints < 1:
+            raise ValueError(
+                f"RefinerConfig: hidden, layers and num_joints must be >= 1, got "
+                f"{self.hidden}, {self.layers}, {self.num_joints}"
+            )
+        if self.bidirectional and self.hidden % 2:
+            raise ValueError(
+                f"RefinerConfig: a bidirectional GRU splits hidden={self.hidden} over two "
+                "directions; it must be even"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"RefinerConfig: dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def causal(self) -> bool:
+        return not self.bidirectional
+
+    @property
+    def features(self) -> int:
+        return self.num_joints * ROT6D
+
+    @property
+    def hidden_per_direction(self) -> int:
+        return self.hidden // 2 if self.bidirectional else self.hidden
+
+
+class MotionRefiner(nn.Module):
+    """``refiner(theta [B, T, 22, 6]) -> theta + delta [B, T, 22, 6]``.
+
+    Usable as the Evaluator's ``refiner`` callable as it is (``[1, T, 22, 6]`` in and out).
+    """
+
+    def __init__(self, config: RefinerConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.gru = nn.GRU(
+            config.features,
+            config.hidden_per_direction,
+            num_layers=config.layers,
+            batch_first=True,
+            dropout=config.dropout if config.layers > 1 else 0.0,
+            bidirectional=config.bidirectional,
+        )
+        self.head = nn.Linear(config.hidden, config.features)
+        nn.init.xavier_uniform_(self.head.weight, gain=OUTPUT_GAIN)
+        nn.init.zeros_(self.head.bias)
+
+    def _check(self, theta: Tensor, frame_dims: int) -> None:
+        expected = (self.config.num_joints, ROT6D)
+        if theta.ndim != frame_dims + 2 or tuple(theta.shape[-2:]) != expected:
+            shape = "[B, T, J, 6]" if frame_dims == 2 else "[B, J, 6]"
+            raise ValueError(
+                f"MotionRefiner: expected {shape} with J = {expected[0]}, got {tuple(theta.shape)}"
+            )
+
+    def forward(self, theta: Tensor) -> Tensor:
+        self._check(theta, frame_dims=2)
+        out, _ = self.gru(theta.flatten(2))
+        return theta + self.head(out).unflatten(-1, theta.shape[-2:])
+
+    def step(self, frame: Tensor, state: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One frame of the causal MRN: ``frame [B, 22, 6]`` and the GRU state (``None`` at the
+        start) -> ``(refined frame [B, 22, 6], state [layers, B, hidden])``.
+
+        Feeding frames 0..T-1 in order gives :meth:`forward` of the whole sequence (in eval mode;
+        in training mode each call draws its own inter-layer dropout).
+        """
+        if not self.config.causal:
+            raise RuntimeError(
+                "MotionRefiner.step: a bidirectional MRN needs the whole sequence "
+                "(its backward direction reads future frames); stream with bidirectional=False"
+            )
+        self._check(frame, frame_dims=1)
+        out, state = self.gru(frame.flatten(1).unsqueeze(1), state)
+        return frame + self.head(out[:, 0]).unflatten(-1, frame.shape[-2:]), state

@@ -1,0 +1,93 @@
+"""The MRN: shapes, residual start, causality of the unidirectional variant, streaming, gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mmar.models.refiner import MotionRefiner, RefinerConfig
+
+TINY = dict(hidden=16, layers=2)
+
+
+def refiner(**overrides) -> MotionRefiner:
+    return MotionRefiner(RefinerConfig(**{**TINY, **overrides}))
+
+
+def motion(batch: int = 2, frames: int = 12) -> torch.Tensor:
+    return torch.randn(batch, frames, 22, 6)
+
+
+@pytest.mark.parametrize("bidirectional", [True, False])
+def test_output_shape_and_gru_widths(bidirectional):
+    model = refiner(bidirectional=bidirectional)
+    assert model(motion()).shape == (2, 12, 22, 6)
+    per_direction = 8 if bidirectional else 16
+    assert model.gru.hidden_size == per_direction and model.gru.bidirectional == bidirectional
+    assert model.head.in_features == 16  # the GRU output is `hidden` wide either way
+
+
+def test_the_released_preset_has_the_published_parameter_count():
+    model = MotionRefiner(RefinerConfig())
+    assert (model.gru.hidden_size, model.gru.num_layers, model.gru.dropout) == (256, 2, 0.1)
+    # DESIGN.md §7: MRN 1.85 M of the 42.36 M counted
+    assert sum(p.numel() for p in model.parameters()) == 1_849_476
+
+
+def test_starts_near_the_identity_and_is_exactly_residual():
+    model = refiner().eval()
+    theta = motion()
+    delta = model(theta) - theta
+    assert 0 < delta.abs().max() < 0.05  # xavier gain 0.01 on the output Linear
+    torch.testing.assert_close(model.head.bias, torch.zeros(22 * 6))
+    torch.nn.init.zeros_(model.head.weight)
+    assert torch.equal(model(theta), theta)
+
+
+@pytest.mark.parametrize("bidirectional", [True, False])
+def test_only_the_unidirectional_refiner_is_causal(bidirectional):
+    model = refiner(bidirectional=bidirectional).eval()
+    torch.nn.init.normal_(model.head.weight)  # a correction large enough to see
+    theta = motion()
+    changed = theta.clone()
+    changed[:, 7:] += torch.randn_like(changed[:, 7:])
+    before, after = model(theta), model(changed)
+    past_equal = torch.allclose(before[:, :7], after[:, :7], atol=1e-6)
+    assert past_equal is not bidirectional  # the backward direction reads the future
+    assert not torch.allclose(before[:, 7:], after[:, 7:])
+
+
+def test_streaming_steps_equal_the_full_pass():
+    model = refiner(bidirectional=False).eval()
+    torch.nn.init.normal_(model.head.weight)
+    theta = motion(frames=9)
+    state, frames = None, []
+    for t in range(theta.shape[1]):
+        out, state = model.step(theta[:, t], state)
+        frames.append(out)
+    assert state.shape == (2, 2, 16)  # [layers, B, hidden]
+    torch.testing.assert_close(torch.stack(frames, dim=1), model(theta))
+    with pytest.raises(RuntimeError, match="bidirectional MRN needs the whole sequence"):
+        refiner().step(theta[:, 0])
+
+
+@pytest.mark.parametrize("bidirectional", [True, False])
+def test_every_parameter_gets_a_gradient(bidirectional):
+    model = refiner(bidirectional=bidirectional).train()
+    model(motion()).square().sum().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_bad_input_and_config_fail_clearly():
+    with pytest.raises(
+        ValueError, match=r"expected \[B, T, J, 6\] with J = 22, got \(2, 12, 132\)"
+    ):
+        refiner()(torch.randn(2, 12, 132))
+    with pytest.raises(ValueError, match=r"expected \[B, J, 6\]"):
+        refiner(bidirectional=False).step(motion())
+    with pytest.raises(ValueError, match="must be even"):
+        RefinerConfig(hidden=15)
+    with pytest.raises(ValueError, match="dropout"):
+        RefinerConfig(dropout=1.0)
+    assert RefinerConfig(hidden=15, bidirectional=False).causal
