@@ -1,14 +1,17 @@
-"""Hydra configuration: composing ``conf/`` outside of ``train.py`` (CLI commands, tests)."""
+"""Hydra configuration: the resolvers ``conf/`` uses, and composing it outside ``train.py``."""
 
 from __future__ import annotations
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from mmar.paths import CONF_DIR
 
+# `${len:${data.tracked_joints}}`: model sizes that follow the data (3 or 4 trackers).
+OmegaConf.register_new_resolver("len", lambda value: len(value), replace=True)
+
 
 def compose(config_name: str = "train", overrides: list[str] | None = None) -> DictConfig:
-    """Compose ``conf/<config_name>.yaml`` with command-line style overrides."""
+    """Compose ``conf/<config_name>.yaml`` with command-line style overrides (no Hydra job)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra

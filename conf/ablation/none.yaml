@@ -1,0 +1,4 @@
+# @package _global_
+# The full model.
+meta:
+  ablation: none

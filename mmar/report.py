@@ -1,0 +1,34 @@
+"""Printing a run's metrics as a table, in the published units."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from mmar.eval.metrics import DEFINITIONS
+
+# Column order of the paper's tables, then the extras mmar also reports.
+ORDER = ("mpjre", "mpjpe", "mpjve", "hand_pe", "upper_pe", "lower_pe", "root_pe", "jitter",
+         "mpjre_body", "root_re", "gt_jitter")  # fmt: skip
+
+
+def print_record(record: Mapping[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    data = record.get("data", {})
+    label = (
+        " (embedded synthetic motion, not comparable with AMASS)" if data.get("synthetic") else ""
+    )
+    table = Table(title=f"{record['id']}{label}")
+    for name in ORDER:
+        table.add_column(f"{name}\n[{DEFINITIONS[name].unit}]", justify="right")
+    table.add_row(*(f"{record['metrics'][n]:.2f}" for n in ORDER))
+    console = Console()
+    console.print(table)
+    stages = ", ".join(
+        f"{name}: " + ("cached" if stage["cached"] else f"{stage['seconds']:.0f} s")
+        for name, stage in record.get("stages", {}).items()
+    )
+    console.print(f"stages: {stages}")
+    console.print(f"record: {record['path']}")

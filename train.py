@@ -1,0 +1,41 @@
+"""Train and evaluate MotionMAR (or an ablation) for one configuration; Hydra multirun for sweeps.
+
+python train.py                                   # the embedded quickstart, CPU, minutes
+python train.py -m ablation=no_sac,no_mrn         # one job per ablation; shared stages reused
+python train.py experiment=paper_s1 data.amass_root=/data/AMASS data.split_dir=/data/protocols
+"""
+
+from __future__ import annotations
+
+import logging
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig
+
+import mmar.config  # noqa: F401  (registers the resolvers conf/ uses)
+from mmar.pipeline import Loggers, failure_record, output_dir, run
+from mmar.report import print_record
+
+log = logging.getLogger("mmar")
+
+
+@hydra.main(config_path="conf", config_name="train", version_base="1.3")
+def main(cfg: DictConfig) -> float | None:
+    loggers = Loggers(cfg, output_dir(cfg))
+    try:
+        record = run(cfg, loggers)
+    except Exception as error:
+        record = failure_record(cfg, error)
+        loggers.close(exit_code=1)
+        log.exception("job failed; record: %s", record["path"])
+        if HydraConfig.get().mode != RunMode.MULTIRUN:
+            raise  # a single run fails loudly; in a sweep the other jobs go on
+        return None
+    print_record(record)
+    return record["metrics"].get("mpjpe")
+
+
+if __name__ == "__main__":
+    main()
