@@ -155,7 +155,8 @@ class Skeleton:
                 f"local_rotmats must be [..., 22, 3, 3], got {tuple(local_rotmats.shape)}"
             )
         offsets = self.offsets.to(local_rotmats).unsqueeze(-1).unbind(0)
-        local = local_rotmats.unbind(-3)  # one split instead of 22 strided views (half the backward)
+        # One split instead of 22 strided views: it halves the backward pass of the FK losses.
+        local = local_rotmats.unbind(-3)
         global_rot = [local[0]]
         positions = [offsets[0].squeeze(-1) + trans.to(local_rotmats)]
         for j in range(1, NUM_JOINTS):
