@@ -52,7 +52,9 @@ tokenizer:
     batch_size: 512
     windows_per_sequence: 500   # an "epoch" = this many random windows per training sequence
     val_sequences: null         # null: every validation sequence
-    val_every: 1
+    val_every: 1                # validate every n epochs
+    log_every: 10               # log training metrics every n steps
+    checkpoint_every_steps: null   # null: checkpoint (for resuming) at every epoch's end
 
 generator:
   _target_: mmar.stages.generator.GeneratorStage
@@ -82,6 +84,8 @@ generator:
     grad_clip: 2.0
     val_sequences: ${..val_sequences}
     val_every: 10
+    log_every: 10
+    checkpoint_every_steps: 2000   # an S1 epoch is ~9400 steps
 
 refiner:
   _target_: mmar.stages.refiner.RefinerStage
@@ -100,6 +104,8 @@ refiner:
     batch_size: 1
     val_sequences: null
     val_every: 10
+    log_every: 50
+    checkpoint_every_steps: null
 
 eval:
   protocol: online              # online (MotionMAR, SAGE) | offline (AGRoL)

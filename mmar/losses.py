@@ -92,16 +92,17 @@ def hand_alignment(
 ) -> Tensor:
     """SmoothL1 between the wrists of the head-aligned prediction and the tracker wrist positions.
 
-    ``pred_rotmats [..., 22, 3, 3]`` are local rotations; ``trackers [..., J, 18]`` follow
-    ``tracked_joints`` ((15, 20, 21) or (0, 15, 20, 21)). A global translation of the prediction
-    has no effect: only where the wrists sit relative to the head counts. A caller that already
+    ``pred_rotmats [..., 22, 3, 3]`` are local rotations; ``trackers [..., J, 18+]`` follow
+    ``tracked_joints`` ((15, 20, 21) or (0, 15, 20, 21)); device sources append a 19th value, the
+    validity mask (a filled frame's position is still the best estimate, so it is used as is).
+    A global translation of the prediction has no effect: only where the wrists sit relative to the head counts. A caller that already
     posed ``pred_rotmats`` (FK at any translation) passes those ``positions [..., 22, 3]`` so FK,
     the costliest part of the backward pass for a small model, runs once.
     """
-    if trackers.shape[-2:] != (len(tracked_joints), 18):
+    if trackers.shape[-2] != len(tracked_joints) or trackers.shape[-1] < 18:
         raise ValueError(
-            f"hand_alignment: trackers must be [..., {len(tracked_joints)}, 18] for tracked "
-            f"joints {list(tracked_joints)}, got {tuple(trackers.shape)}"
+            f"hand_alignment: trackers must be [..., {len(tracked_joints)}, 18 or more] for "
+            f"tracked joints {list(tracked_joints)}, got {tuple(trackers.shape)}"
         )
     head, *wrists = tracker_rows(tracked_joints, (HEAD, *GROUPS["hands"]))
     tracked = trackers[..., POSITION]

@@ -7,7 +7,7 @@ from typing import Any
 
 from mmar.eval.metrics import DEFINITIONS
 
-# Column order of the paper's tables, then the extras mmar also reports.
+# The paper's column order, then the extras mmar also reports.
 ORDER = ("mpjre", "mpjpe", "mpjve", "hand_pe", "upper_pe", "lower_pe", "root_pe", "jitter",
          "mpjre_body", "root_re", "gt_jitter")  # fmt: skip
 
@@ -17,18 +17,21 @@ def print_record(record: Mapping[str, Any]) -> None:
     from rich.table import Table
 
     data = record.get("data", {})
-    label = (
-        " (embedded synthetic motion, not comparable with AMASS)" if data.get("synthetic") else ""
+    note = "embedded synthetic motion: not comparable with AMASS" if data.get("synthetic") else ""
+    table = Table(
+        title=f"{data.get('name', '?')} · {record['meta']['ablation']} · seed {record['seed']}",
+        caption=note,
     )
-    table = Table(title=f"{record['id']}{label}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("unit")
     for name in ORDER:
-        table.add_column(f"{name}\n[{DEFINITIONS[name].unit}]", justify="right")
-    table.add_row(*(f"{record['metrics'][n]:.2f}" for n in ORDER))
+        table.add_row(name, f"{record['metrics'][name]:.2f}", DEFINITIONS[name].unit)
     console = Console()
     console.print(table)
     stages = ", ".join(
-        f"{name}: " + ("cached" if stage["cached"] else f"{stage['seconds']:.0f} s")
+        f"{name} " + ("(cached)" if stage["cached"] else f"{stage['seconds']:.0f} s")
         for name, stage in record.get("stages", {}).items()
     )
-    console.print(f"stages: {stages}")
+    console.print(f"stages: {stages}; total {record['timings']['total']:.0f} s")
     console.print(f"record: {record['path']}")

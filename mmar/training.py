@@ -32,9 +32,12 @@ def make_trainer(
     progress: bool = True,
 ) -> L.Trainer:
     """A Trainer for one stage: ``trainer`` = hardware (conf/trainer), ``fit`` = the stage's schedule."""
+    # The newest checkpoint only (top-1 without a monitor), and last.ckpt linking to it: a kill while
+    # writing a new one leaves the link on the previous, complete file.
+    steps = fit.get("checkpoint_every_steps")
     checkpoint = ModelCheckpoint(
-        dirpath=entry.checkpoint_dir, filename="epoch{epoch}", save_last=True, save_top_k=0,
-        every_n_epochs=1, save_on_train_epoch_end=True,
+        dirpath=entry.checkpoint_dir, filename="{epoch}-{step}", save_top_k=1, save_last="link",
+        every_n_epochs=None if steps else 1, every_n_train_steps=steps, save_on_train_epoch_end=True,
     )  # fmt: skip
     return L.Trainer(
         accelerator=trainer.get("accelerator", "cpu"),

@@ -58,3 +58,30 @@ def _deterministic(tmp_path, monkeypatch):
     monkeypatch.setenv("MMAR_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb"))
+
+
+# Seconds-scale pipeline runs for tests of plumbing (not quality): experiment=smoke shrunk further.
+TINY_STAGES = [
+    "experiment=smoke",
+    "prepare.workers=1",
+    "tokenizer.fit.epochs=1",
+    "tokenizer.fit.windows_per_sequence=8",
+    "generator.fit.epochs=1",
+    "generator.fit.windows_per_sequence=8",
+    "refiner.fit.epochs=1",
+]
+TINY = [
+    *TINY_STAGES,
+    "data.synthetic.subjects=3",
+    "data.synthetic.takes_per_subject=3",
+    "data.synthetic.seconds=[2.0,3.0]",
+]
+
+
+def job_overrides(tmp_path: Path) -> list[str]:
+    """Cache, records and logs of a test's pipeline runs, all under its tmp folder."""
+    return [
+        f"paths.cache_dir={tmp_path / 'cache'}",
+        f"paths.results_dir={tmp_path / 'results'}",
+        f"paths.output_dir={tmp_path / 'out'}",
+    ]

@@ -1,0 +1,186 @@
+"""The whole pipeline: the quickstart at test sizes, stage reuse across a sweep, resuming a killed
+run, and the records it writes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mmar.config import compose
+from mmar.data.prepare import prepare
+from mmar.eval.baselines import MeanPosePredictor
+from mmar.eval.evaluate import Evaluator
+from mmar.pipeline import run
+from mmar.results import load_records
+from tests.conftest import REPO, TINY, TINY_STAGES, job_overrides
+
+
+def records(tmp_path: Path) -> list[dict]:
+    return load_records(tmp_path / "results" / "runs")
+
+
+@pytest.mark.slow
+def test_quickstart_at_test_sizes_beats_the_mean_pose(tmp_path):
+    cfg = compose("train", ["experiment=smoke", *job_overrides(tmp_path)])
+    record = run(cfg)
+    assert record["status"] == "ok" and record["data"]["synthetic"]
+    assert all(math.isfinite(v) for v in record["metrics"].values())
+    assert [r["id"] for r in records(tmp_path)] == [record["id"]]
+    store = prepare(cfg.data, cfg.paths.cache_dir, 1, progress=False)
+    mean_pose = MeanPosePredictor.from_split(store.split("train"))
+    baseline = Evaluator(mean_pose).evaluate(store.split("test")).metrics
+    for metric in ("mpjpe", "mpjre", "hand_pe", "upper_pe", "lower_pe"):
+        assert record["metrics"][metric] < baseline[metric], metric
+    assert record["metrics"]["mpjpe"] < 0.75 * baseline["mpjpe"]
+    assert set(record["stages"]) == {"tokenizer", "generator", "refiner"}
+    assert record["parameters"]["counted"] == (
+        record["parameters"]["generator"] + record["parameters"]["refiner"]
+    )
+
+
+def test_no_mrn_scores_the_decoded_motion(tmp_path):
+    record = run(compose("train", [*TINY, "ablation=no_mrn", *job_overrides(tmp_path)]))
+    assert set(record["stages"]) == {"tokenizer", "generator"}
+    assert record["meta"]["ablation"] == "no_mrn" and math.isfinite(record["metrics"]["mpjpe"])
+
+
+def _train(tmp_path: Path, *overrides: str, **popen) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    command = [sys.executable, str(REPO / "train.py"), *overrides]
+    command += [o for o in job_overrides(tmp_path) if not o.startswith("paths.output_dir")]
+    return subprocess.Popen(command, cwd=tmp_path, env=env, text=True, **popen)
+
+
+@pytest.mark.slow
+def test_a_sweep_trains_the_shared_tokenizer_once_and_survives_a_failing_job(tmp_path):
+    """4 jobs: heads=3 does not divide the width, so those two fail; the others share a tokenizer."""
+    sweep = _train(
+        tmp_path, "-m", *TINY, "ablation=none,no_sac", "generator.model.heads=2,3",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}", stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    output, _ = sweep.communicate(timeout=600)
+    assert sweep.returncode == 0, output
+    done = sorted(records(tmp_path), key=lambda r: (r["meta"]["ablation"], r["status"] == "ok"))
+    assert [(r["meta"]["ablation"], r["status"]) for r in done] == [
+        ("no_sac", "failed"), ("no_sac", "ok"), ("none", "failed"), ("none", "ok"),
+    ]  # fmt: skip
+    assert all("divisible" in r["error"] for r in done if r["status"] == "failed")
+    no_sac, none = (r for r in done if r["status"] == "ok")
+    assert no_sac["stages"]["tokenizer"]["key"] == none["stages"]["tokenizer"]["key"]
+    # none ran first (Hydra's job order) and trained it; no_sac reused it
+    assert not none["stages"]["tokenizer"]["cached"] and no_sac["stages"]["tokenizer"]["cached"]
+    assert no_sac["stages"]["generator"]["key"] != none["stages"]["generator"]["key"]
+    assert not no_sac["stages"]["generator"]["cached"]
+    trained = list((tmp_path / "cache" / "stages" / "tokenizer").iterdir())
+    assert len(trained) == 1
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    overrides = [*TINY, "tokenizer.fit.epochs=60", "stages=[tokenizer,generator]"]
+    job = _train(
+        tmp_path,
+        *overrides,
+        "hydra.run.dir=out1",
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    stages = tmp_path / "cache" / "stages" / "tokenizer"
+    deadline = time.monotonic() + 300
+    while not list(stages.glob("*/checkpoints/last.ckpt")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    job.send_signal(signal.SIGKILL)
+    job.wait()
+    (entry,) = stages.iterdir()
+    assert (entry / "checkpoints" / "last.ckpt").is_file() and not (entry / "model.pt").exists()
+
+    again = _train(
+        tmp_path, *overrides, "hydra.run.dir=out2", stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    output, _ = again.communicate(timeout=600)
+    assert again.returncode == 0, output
+    log = (tmp_path / "out2" / "train.log").read_text()
+    assert "resuming from" in log and "last.ckpt" in log
+    epochs = [
+        int(line.split(",")[0])
+        for line in (tmp_path / "out2" / "tokenizer" / "version_0" / "metrics.csv")
+        .read_text()
+        .splitlines()[1:]
+    ]
+    assert min(epochs) > 0, "the rerun started again from the first epoch"
+    (record,) = records(tmp_path)
+    assert record["status"] == "ok" and not record["stages"]["tokenizer"]["cached"]
+    assert (entry / "model.pt").is_file()
+
+
+def test_records_are_strict_json_with_what_tables_need(tmp_path):
+    record = run(
+        compose("train", [*TINY, "stages=[tokenizer,generator]", *job_overrides(tmp_path)])
+    )
+    saved = json.loads(Path(record["path"]).read_text())
+    for key in (
+        "id",
+        "meta",
+        "seed",
+        "data",
+        "metrics",
+        "stages",
+        "parameters",
+        "timings",
+        "config",
+        "versions",
+        "git_commit",
+    ):
+        assert key in saved, key
+    assert saved["data"]["protocol"] == "synthetic" and saved["config"]["seed"] == 0
+    assert len(saved["per_sequence"]) == saved["data"]["counts"]["test"]
+
+
+def test_wandb_runs_offline_and_logs_every_stage(tmp_path, monkeypatch):
+    monkeypatch.delenv("WANDB_MODE", raising=False)  # the default must be offline by itself
+    logging = ["tokenizer.fit.log_every=1", "generator.fit.log_every=1"]  # TINY trains a step
+    overrides = [*TINY, *logging, "stages=[tokenizer,generator]", "logger=wandb"]
+    record = run(compose("train", [*overrides, *job_overrides(tmp_path)]))
+    assert record["status"] == "ok" and os.environ["WANDB_MODE"] == "offline"
+    (offline,) = (tmp_path / "out" / "wandb").glob("offline-run-*")
+    (history,) = offline.glob("*.wandb")
+    logged = history.read_bytes()
+    for key in ("tokenizer-train/loss", "generator-train/loss", "test/per_sequence", "test/mpjpe"):
+        assert key.encode() in logged, key
+
+
+def test_cmu_clips_end_to_end(tmp_path, cmu_dir):
+    record = run(
+        compose(
+            "train", [*TINY_STAGES, "data=cmu", f"data.bvh_dir={cmu_dir}", *job_overrides(tmp_path)]
+        )
+    )
+    assert (
+        record["status"] == "ok"
+        and record["data"]["name"] == "cmu"
+        and not record["data"]["synthetic"]
+    )
+    assert record["data"]["counts"] == {"train": 5, "test": 2}
+    assert all(math.isfinite(v) for v in record["metrics"].values())
+
+
+def test_gorp_sim_from_the_cmu_clips_end_to_end(tmp_path, cmu_dir):
+    overrides = [
+        *TINY_STAGES,
+        "data=gorp_sim_cmu",
+        f"data.base.bvh_dir={cmu_dir}",
+        *job_overrides(tmp_path),
+    ]
+    cfg = compose("train", overrides)
+    assert cfg.tokenizer.model.tracker_dim == cfg.generator.model.tracker_dim == 19
+    record = run(cfg)
+    assert record["status"] == "ok" and record["data"]["protocol"] == "gorp_sim"
+    assert all(math.isfinite(record["metrics"][m]) for m in ("mpjpe", "mpjve"))
