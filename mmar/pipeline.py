@@ -1,6 +1,6 @@
 """The whole pipeline for one resolved config: prepare -> trained stages -> evaluation -> record.
 
-Each model family (MotionMAR; SAGE later) declares its stages — their order, what each is trained
+Each model family (MotionMAR, SAGE) declares its stages — their order, what each is trained
 from and how its data is fed — and how its trained stages become a predictor for the evaluation
 protocol. Every stage goes through the content-addressed cache (:mod:`mmar.stage_cache`): trained
 once, reused by every later job whose config leads to the same stage.
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,14 @@ from mmar.training import fit_stage, make_trainer
 from mmar.utils import plain, stable_hash
 
 log = logging.getLogger(__name__)
+
+# What Lightning says about every fit that is expected here: the frozen upstream models are in eval
+# mode on purpose, the store is memory-mapped (loader workers are optional), tiny runs log rarely.
+for message in (
+    ".*module\\(s\\) in eval mode.*", ".*does not have many workers.*",
+    ".*smaller than the logging interval.*", ".*isinstance\\(treespec, LeafSpec\\).*",
+):  # fmt: skip
+    warnings.filterwarnings("ignore", message=message)
 
 
 def window_datamodule(
@@ -76,12 +85,26 @@ def motionmar_predictor(entries: Mapping[str, StageEntry], cfg: DictConfig):
         entries["tokenizer"].model_file, entries["generator"].model_file, plain(cfg.generator.decoding),
         seed=cfg.seed,
     )  # fmt: skip
-    refiner = None
-    if "refiner" in entries:
-        from mmar.stages.refiner import load_refiner
+    return predictor, trained_refiner(entries, "refiner")
 
-        refiner = load_refiner(entries["refiner"].model_file)
-    return predictor, refiner
+
+def trained_refiner(entries: Mapping[str, StageEntry], stage: str):
+    """The frozen GRU refiner of ``stage``, or None where the job has no such stage (no_mrn)."""
+    if stage not in entries:
+        return None
+    from mmar.stages.refiner import load_refiner
+
+    return load_refiner(entries[stage].model_file)
+
+
+def sage_predictor(entries: Mapping[str, StageEntry], cfg: DictConfig):
+    from mmar.stages.sage import load_sage_predictor
+
+    predictor = load_sage_predictor(
+        entries["sage_upper"].model_file, entries["sage_lower"].model_file,
+        entries["sage_decoder"].model_file, cfg.sage_decoder.sample_steps, seed=cfg.seed,
+    )  # fmt: skip
+    return predictor, trained_refiner(entries, "sage_refiner")
 
 
 FAMILIES: dict[str, Family] = {
@@ -98,6 +121,20 @@ FAMILIES: dict[str, Family] = {
             "generator",
             "refiner",
         ),  # the paper's 42.36 M: MAN with SAC + MRN, tokenizer not counted
+    ),
+    "sage": Family(
+        stages={
+            "sage_vqvae": StageSpec(),
+            "sage_upper": StageSpec(upstream=("sage_vqvae",)),
+            "sage_lower": StageSpec(upstream=("sage_vqvae", "sage_upper")),
+            "sage_decoder": StageSpec(upstream=("sage_vqvae", "sage_upper", "sage_lower")),
+            "sage_refiner": StageSpec(
+                ("sage_upper", "sage_lower", "sage_decoder"), module_datamodule, cache_dir=True
+            ),
+        },
+        predictor=sage_predictor,
+        # the published preset has 136.47 M parameters over all five (the paper lists 137.35 M)
+        counted=("sage_vqvae", "sage_upper", "sage_lower", "sage_decoder", "sage_refiner"),
     ),
 }
 
@@ -256,6 +293,8 @@ def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
     from mmar.results import new_record, write_record
 
     started = time.perf_counter()
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.seed"):
+        logging.getLogger(name).setLevel(logging.WARNING)  # per-fit chatter; errors still show
     loggers = loggers or Loggers(cfg, output_dir(cfg))
     if cfg.family not in FAMILIES:
         raise ValueError(f"family={cfg.family!r} unknown; known: {', '.join(FAMILIES)}")

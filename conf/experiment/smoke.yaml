@@ -1,18 +1,49 @@
 # @package _global_
-# Seconds-scale settings for tests and CI: the quickstart path with a smaller synthetic set, smaller
-# models and a few epochs. Not a benchmark of quality.
+# Test sizes (about a minute on 2 CPU cores): the quickstart's data and stages with smaller models
+# and fewer steps. Good enough to beat the mean pose on MPJPE, MPJRE and Hand PE; not a benchmark.
+# Tests that only check plumbing shrink it further with overrides (tests/conftest.py, TINY).
 defaults:
   - quickstart
 meta:
   experiment: smoke
-data:
-  synthetic:
-    subjects: 4
-    takes_per_subject: 3
-    seconds: [3.0, 4.0]
-prepare:
-  workers: 1
 tokenizer:
+  model:
+    width: 64
+    heads: 2
+    enc_layers: 1
+    dec_layers: 1
+    code_dim: 16
+    codebook_size: 64
+  optim:
+    lr: 2.0e-3
+    milestones: [15]
+  fit:
+    epochs: 20
+    batch_size: 64
+    windows_per_sequence: 20
+    val_every: 20
+generator:
+  model:
+    depth: 2
+    width: 64
+    heads: 2
+  optim:
+    lr: 2.0e-3
+  fit:
+    epochs: 15
+    batch_size: 64
+    windows_per_sequence: 20
+    val_every: 15
+  val_sequences: 1
+refiner:
+  model:
+    hidden: 64
+  clip_frames: 100
+  fit:
+    epochs: 3
+    val_every: 3
+progress: false
+sage_vqvae:
   model:
     width: 32
     heads: 2
@@ -20,27 +51,47 @@ tokenizer:
     dec_layers: 1
     code_dim: 16
     codebook_size: 64
+  optim:
+    lr: 2.0e-3
+    milestones: [6]
+  stats_batches: 5
   fit:
-    epochs: 4
-    batch_size: 128
-    windows_per_sequence: 100
-    val_every: 4
-generator:
+    epochs: 8
+    batch_size: 64
+    windows_per_sequence: 20
+    val_every: 8
+sage_upper:
   model:
+    width: 32
     depth: 2
+    heads: 2
+  optim:
+    lr: 2.0e-3
+    milestones: [8]
+  fit:
+    epochs: 8
+    batch_size: 64
+    windows_per_sequence: 20
+    val_sequences: 1
+    val_every: 8
+sage_decoder:
+  model:
     width: 32
     heads: 2
-  fit:
-    epochs: 4
-    batch_size: 128
-    windows_per_sequence: 100
-    val_every: 4
+    layers: 1
+  optim:
+    lr: 2.0e-3
+    milestones: [6]
   val_sequences: 1
-refiner:
+  fit:
+    epochs: 6
+    batch_size: 64
+    windows_per_sequence: 20
+    val_every: 6
+sage_refiner:
   model:
     hidden: 32
   clip_frames: 100
   fit:
     epochs: 2
     val_every: 2
-progress: false

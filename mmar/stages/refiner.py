@@ -20,6 +20,9 @@ states, weight 1 each, with its L1 velocity distance). A term whose weight is 0 
 the terms run in float32 even under mixed precision (third differences of positions are far below
 fp16's resolution).
 
+:class:`BaseRefinerStage` is this training on any predictor's cached output; SAGE's refiner
+(:mod:`mmar.stages.sage_refiner`) is one.
+
 Logged: ``train/loss``, ``val/loss`` and each term as ``{train,val}/loss/<term>``. Validation
 refines each whole validation sequence's cached online prediction and logs every published metric
 (``val/mpjpe``, ...) beside the unrefined ``val/unrefined/{mpjpe,mpjve,jitter}``.
@@ -44,7 +47,12 @@ from mmar.eval.metrics import SequenceMetric, metric_collection
 from mmar.models.refiner import MotionRefiner, RefinerConfig
 from mmar.predictor import Decoding
 from mmar.stages.common import check_data, export_model, load_model, with_defaults
-from mmar.stages.refiner_data import MIN_FRAMES, GeneratedInputs, RefinerDataModule
+from mmar.stages.refiner_data import (
+    MIN_FRAMES,
+    GeneratedInputs,
+    PredictedInputs,
+    RefinerDataModule,
+)
 from mmar.utils import plain
 
 KIND = "refiner"
@@ -82,50 +90,35 @@ def _check_loss(config: dict) -> None:
         raise ValueError(f"RefinerStage: loss weights must be >= 0, got {negative}")
 
 
-class RefinerStage(L.LightningModule):
-    def __init__(
-        self,
-        model: dict,
-        loss: dict,
-        optim: dict,
-        data: dict,
-        tokenizer_path: str,
-        generator_path: str,
-        decoding: dict,
-        clip_frames: int = 500,
-        cache_dir: str | None = None,
-    ):
+class BaseRefinerStage(L.LightningModule):
+    """The MRN's training without its inputs: a subclass saves its hyperparameters and sets
+    ``self.inputs``, the :class:`~mmar.stages.refiner_data.PredictedInputs` of its predictor."""
+
+    inputs: PredictedInputs
+
+    def __init__(self, model: dict, loss: dict, optim: dict, data: dict, clip_frames: int):
         super().__init__()
-        model, loss, optim, data, decoding = map(plain, (model, loss, optim, data, decoding))
-        skeleton = check_data("RefinerStage", data)
-        self.loss_config = with_defaults("RefinerStage", "loss", dict(loss), LOSS_DEFAULTS)
+        model, loss, optim, data = map(plain, (model, loss, optim, data))
+        name = type(self).__name__
+        skeleton = check_data(name, data)
+        self.loss_config = with_defaults(name, "loss", dict(loss), LOSS_DEFAULTS)
         _check_loss(self.loss_config)
-        self.optim_config = with_defaults("RefinerStage", "optim", dict(optim), OPTIM_DEFAULTS)
+        self.optim_config = with_defaults(name, "optim", dict(optim), OPTIM_DEFAULTS)
         self.window = int(data["window"])
         if clip_frames < self.window + MIN_FRAMES - 1:
             raise ValueError(
-                f"RefinerStage: clip_frames={clip_frames} leaves fewer than {MIN_FRAMES} refined "
+                f"{name}: clip_frames={clip_frames} leaves fewer than {MIN_FRAMES} refined "
                 f"frames after the first {self.window}-frame window"
             )
         unknown = set(model) - {f.name for f in fields(RefinerConfig)}
         if unknown:
-            raise ValueError(
-                f"RefinerStage: unknown model (RefinerConfig) fields {sorted(unknown)}"
-            )
-        self.save_hyperparameters({
-            "model": model, "loss": loss, "optim": optim, "data": data, "decoding": decoding,
-            "tokenizer_path": str(tokenizer_path), "generator_path": str(generator_path),
-            "clip_frames": clip_frames, "cache_dir": None if cache_dir is None else str(cache_dir),
-        })  # fmt: skip
+            raise ValueError(f"{name}: unknown model (RefinerConfig) fields {sorted(unknown)}")
 
         self.model = MotionRefiner(RefinerConfig(**{"num_joints": NUM_JOINTS, **model}))
         self.clip_frames = clip_frames
         self.tracked_joints = tuple(int(j) for j in data["tracked_joints"])
         (self.head_row,) = losses.tracker_rows(self.tracked_joints, (losses.HEAD,))
         self.skeleton = skeleton
-        self.inputs = GeneratedInputs(
-            tokenizer_path, generator_path, Decoding.of(decoding), self.window, cache_dir
-        )
         # The predictions come from the cache: the Evaluator only poses and scores them.
         self.evaluator = Evaluator(
             None, window=self.window, fps=data["fps"], skeleton=self.skeleton
@@ -223,6 +216,33 @@ class RefinerStage(L.LightningModule):
     def export(self) -> dict:
         """What the pipeline saves as the stage's ``model.pt``."""
         return export_model(KIND, self.model)
+
+
+class RefinerStage(BaseRefinerStage):
+    """The MRN on the frozen MotionMAR predictor (tokenizer + MAN, ``decoding``)."""
+
+    def __init__(
+        self,
+        model: dict,
+        loss: dict,
+        optim: dict,
+        data: dict,
+        tokenizer_path: str,
+        generator_path: str,
+        decoding: dict,
+        clip_frames: int = 500,
+        cache_dir: str | None = None,
+    ):
+        model, loss, optim, data, decoding = map(plain, (model, loss, optim, data, decoding))
+        super().__init__(model, loss, optim, data, clip_frames)
+        self.save_hyperparameters({
+            "model": model, "loss": loss, "optim": optim, "data": data, "decoding": decoding,
+            "tokenizer_path": str(tokenizer_path), "generator_path": str(generator_path),
+            "clip_frames": clip_frames, "cache_dir": None if cache_dir is None else str(cache_dir),
+        })  # fmt: skip
+        self.inputs = GeneratedInputs(
+            tokenizer_path, generator_path, Decoding.of(decoding), self.window, cache_dir
+        )
 
 
 def load_refiner(path: str | Path) -> MotionRefiner:

@@ -1,8 +1,9 @@
 """The refiner stage's data: the frozen predictor's output, generated once and cached.
 
-:class:`GeneratedInputs` runs the frozen MotionMAR predictor (tokenizer + MAN, the test decoding
-settings) over whole store sequences with the online protocol and caches each set of sequences as a
-small store split (``pred6d.npy`` [frames, 22, 6] float32, ``offsets.npy``, ``names.json``) in
+:class:`PredictedInputs` runs a frozen predictor — :class:`GeneratedInputs`: MotionMAR's (tokenizer +
+MAN, the test decoding settings); :class:`~mmar.stages.sage_refiner.SageInputs`: SAGE's — over
+whole store sequences with the online protocol and caches each set of sequences as a small store
+split (``pred6d.npy`` [frames, 22, 6] float32, ``offsets.npy``, ``names.json``) in
 ``<cache_dir>/<split>-<hash>/``. The hash covers everything the prediction depends on (the model
 files' contents, the decoding settings, the window, the store and the sequences), so a cache is
 reused exactly when it is still right; ``complete.json`` is written last and marks it finished.
@@ -19,11 +20,14 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 from torch.utils.data import Dataset
 
 from mmar.data.datamodule import MotionDataModule, SequenceDataset
@@ -51,42 +55,51 @@ def file_digest(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-class GeneratedInputs:
-    """The online prediction of store sequences by a frozen predictor, generated once per set."""
+class PredictedInputs(ABC):
+    """The online prediction of store sequences by a frozen predictor, generated once per set.
+
+    A subclass names the predictor: its ``model_files`` (their contents key the cache), its
+    :meth:`settings` (they key it too), how to load it (:meth:`predictor`) and the
+    :meth:`sizes` it takes.
+    """
 
     def __init__(
         self,
-        tokenizer_path: str | Path,
-        generator_path: str | Path,
-        decoding: Decoding,
+        model_files: Mapping[str, str | Path],
         window: int = 20,
         cache_dir: str | Path | None = None,
         batch_windows: int = GENERATE_BATCH_WINDOWS,
     ) -> None:
-        self.tokenizer_path, self.generator_path = Path(tokenizer_path), Path(generator_path)
-        self.decoding, self.window, self.batch_windows = decoding, window, batch_windows
+        self.model_files = {name: Path(path) for name, path in model_files.items()}
+        self.window, self.batch_windows = window, batch_windows
         self.cache_dir = Path(cache_dir) if cache_dir else default_cache_dir() / "refiner-inputs"
+
+    @abstractmethod
+    def settings(self) -> dict:
+        """What the prediction depends on beyond the model files (decoding, sampling)."""
+
+    @abstractmethod
+    def predictor(self) -> nn.Module:
+        """The frozen predictor: ``trackers [N, W, J, D] -> [N, W, 22, 6]``."""
+
+    @abstractmethod
+    def sizes(self, predictor: nn.Module) -> tuple[int, int]:
+        """The number of trackers and the window the predictor takes."""
 
     @cached_property
     def _models(self) -> dict[str, str]:
-        return {
-            "tokenizer": file_digest(self.tokenizer_path),
-            "man": file_digest(self.generator_path),
-        }
+        return {name: file_digest(path) for name, path in self.model_files.items()}
 
     def folder(self, store: MotionStore, split: str, sequences: np.ndarray) -> Path:
         """Where the prediction of ``store``'s ``split`` sequences ``sequences`` is cached."""
         stored = store.split(split)
         key = {
-            "version": CACHE_VERSION, "models": self._models, "decoding": self.decoding.as_dict(),
+            "version": CACHE_VERSION, "models": self._models, "decoding": self.settings(),
             "window": self.window, "store": stable_hash(store.manifest), "split": split,
             "names": [stored.names[i] for i in sequences],
             "frames": stored.lengths[sequences].tolist(),
         }  # fmt: skip
         return self.cache_dir / f"{split}-{stable_hash(key)}"
-
-    def predictor(self) -> MotionMARPredictor:
-        return load_predictor(self.tokenizer_path, self.generator_path, self.decoding)
 
     def get(
         self,
@@ -108,12 +121,12 @@ class GeneratedInputs:
         started = time.perf_counter()
         log.info("generating refiner inputs of %d sequences on %s", len(sequences), device)
         predictor = self.predictor().to(device)
-        config, tracked = predictor.tokenizer.config, split.fields["trackers"].shape[1]
-        if (config.tracker_joints, config.window) != (tracked, self.window):
+        (trackers, window), tracked = self.sizes(predictor), split.fields["trackers"].shape[1]
+        if (trackers, window) != (tracked, self.window):
+            name, path = next(iter(self.model_files.items()))
             raise ValueError(
-                f"the tokenizer {self.tokenizer_path} takes {config.tracker_joints} trackers and "
-                f"{config.window}-frame windows; {split.path} has {tracked} trackers and the "
-                f"refiner stage window {self.window}"
+                f"the {name} {path} takes {trackers} trackers and {window}-frame windows; "
+                f"{split.path} has {tracked} trackers and the refiner stage window {self.window}"
             )
 
         def parts():
@@ -126,6 +139,35 @@ class GeneratedInputs:
         write_split(folder, parts(), total=int(split.lengths[sequences].sum()))
         write_json(folder / COMPLETE, {"sequences": len(sequences), "source": str(split.path)})
         log.info("refiner inputs in %s (%.1f s)", folder, time.perf_counter() - started)
+
+
+class GeneratedInputs(PredictedInputs):
+    """The MotionMAR predictor's inputs: the tokenizer and MAN of two model files, decoded with
+    the test decoding settings."""
+
+    def __init__(
+        self,
+        tokenizer_path: str | Path,
+        generator_path: str | Path,
+        decoding: Decoding,
+        window: int = 20,
+        cache_dir: str | Path | None = None,
+        batch_windows: int = GENERATE_BATCH_WINDOWS,
+    ) -> None:
+        files = {"tokenizer": tokenizer_path, "man": generator_path}
+        super().__init__(files, window, cache_dir, batch_windows)
+        self.tokenizer_path, self.generator_path = Path(tokenizer_path), Path(generator_path)
+        self.decoding = decoding
+
+    def settings(self) -> dict:
+        return self.decoding.as_dict()
+
+    def predictor(self) -> MotionMARPredictor:
+        return load_predictor(self.tokenizer_path, self.generator_path, self.decoding)
+
+    def sizes(self, predictor: MotionMARPredictor) -> tuple[int, int]:
+        config = predictor.tokenizer.config
+        return config.tracker_joints, config.window
 
 
 def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -211,7 +253,7 @@ class RefinerDataModule(MotionDataModule):
     def __init__(
         self,
         store: str | MotionStore,
-        inputs: GeneratedInputs,
+        inputs: PredictedInputs,
         clip_frames: int = 500,
         batch_size: int = 1,
         **options,

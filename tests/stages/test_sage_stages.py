@@ -1,0 +1,323 @@
+"""The SAGE stages: each trains a step, they chain through their model files into a predictor for
+the Evaluator, checkpoints stay strict, and the whole pipeline runs as ``model=sage``."""
+
+from __future__ import annotations
+
+import math
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from mmar import losses
+from mmar.body.rotations import sixd_to_rotmat
+from mmar.config import compose
+from mmar.data.datamodule import MotionDataModule
+from mmar.data.prepare import prepare
+from mmar.eval.baselines import MeanPosePredictor
+from mmar.eval.evaluate import Evaluator
+from mmar.eval.protocol import online_predict
+from mmar.models.sage import SagePredictor
+from mmar.models.sage_vqvae import PARTS
+from mmar.pipeline import run
+from mmar.stages.refiner import load_refiner
+from mmar.stages.sage import load_decoder, load_denoiser, load_sage_predictor, load_tokenizers
+from mmar.stages.sage_decoder import SageDecoderStage
+from mmar.stages.sage_diffusion import SageDiffusionStage
+from mmar.stages.sage_refiner import SageRefinerStage
+from mmar.stages.sage_vqvae import SageVQVAEStage
+from tests.conftest import job_overrides
+from tests.data.helpers import write_motion
+
+C = 8
+TINY = {
+    "vqvae": dict(width=16, heads=2, enc_layers=1, dec_layers=1, code_dim=C, codebook_size=16),
+    "denoiser": dict(width=16, depth=1, heads=2),
+    "decoder": dict(width=16, heads=2, layers=1),
+    "refiner": dict(hidden=8, bidirectional=False),
+}
+STEPS = 5
+# experiment=smoke at plumbing sizes: a few seconds per stage
+PIPELINE_TINY = [
+    "model=sage", "experiment=smoke", "data.synthetic.subjects=2", "data.synthetic.takes_per_subject=3",
+    "data.synthetic.seconds=[1.0,1.5]", "prepare.workers=1", "eval.max_sequences=1",
+    *(f"{stage}.fit.epochs=1" for stage in ("sage_vqvae", "sage_upper", "sage_decoder", "sage_refiner")),
+    *(f"{stage}.fit.windows_per_sequence=4" for stage in ("sage_vqvae", "sage_upper", "sage_decoder")),
+]  # fmt: skip
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture
+def one_thread():
+    """Step times of a tiny model are dominated by thread synchronisation on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """Five training sequences of 50 to 70 frames (60 fps) and one test sequence."""
+    root = tmp_path_factory.mktemp("raw")
+    names = {"train": [f"A/s{i}/take_poses.npz" for i in range(5)], "test": ["A/t/take_poses.npz"]}
+    (root / "splits").mkdir()
+    for split, files in names.items():
+        for i, name in enumerate(files):
+            write_motion(root / name, frames=100 + 10 * i, seed=i + 7 * (split == "test"))
+        (root / "splits" / f"{split}.txt").write_text("\n".join(files) + "\n")
+    data = {"name": "toy", "source": "folder", "root": str(root), "tracked_joints": [15, 20, 21]}
+    return prepare(data, tmp_path_factory.mktemp("cache"), workers=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def data(store):
+    rest = store.manifest["skeleton"]["rest_joints"]
+    return {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": 20}
+
+
+def windows(store) -> MotionDataModule:
+    return MotionDataModule(store, windows_per_sequence=4, batch_size=8, val_fraction=0.2)
+
+
+def fit_one_step(stage: L.LightningModule, datamodule) -> L.Trainer:
+    trainer = L.Trainer(
+        max_epochs=1, limit_train_batches=1, limit_val_batches=1, logger=False,
+        enable_checkpointing=False, accelerator="cpu", enable_progress_bar=False,
+        enable_model_summary=False,
+    )  # fmt: skip
+    trainer.fit(stage, datamodule)
+    return trainer
+
+
+def trained(stage: L.LightningModule, datamodule, path) -> dict:
+    """One step of ``stage``: its logged values, whether its weights moved, its model file."""
+    before = {k: v.clone() for k, v in stage.state_dict().items()}
+    logged = dict(fit_one_step(stage, datamodule).callback_metrics)
+    moved = any(not torch.equal(v, before[k]) for k, v in stage.state_dict().items())
+    torch.save(stage.export(), path)
+    return {"stage": stage, "logged": logged, "moved": moved, "path": str(path)}
+
+
+def diffusion(data, part: str, chain: dict, **kwargs) -> SageDiffusionStage:
+    upper = {"sage_upper_path": chain["upper"]["path"]} if part == "lower" else {}
+    return SageDiffusionStage(
+        TINY["denoiser"], {}, {}, data, part, chain["vqvae"]["path"], **upper, **kwargs
+    )
+
+
+def decoder(data, chain: dict, latents: str = "sampled") -> SageDecoderStage:
+    paths = (chain[name]["path"] for name in ("vqvae", "upper", "lower"))
+    return SageDecoderStage(TINY["decoder"], {}, {}, data, *paths, latents, STEPS, 1)
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory, store, data) -> dict:
+    """The four network stages trained one step each, in the pipeline's order."""
+    folder, chain = tmp_path_factory.mktemp("stages"), {}
+    vqvae = SageVQVAEStage(TINY["vqvae"], {}, {}, data, stats_batches=2)
+    chain["vqvae"] = trained(vqvae, windows(store), folder / "vqvae.pt")
+    for part in ("upper", "lower"):
+        chain[part] = trained(diffusion(data, part, chain), windows(store), folder / f"{part}.pt")
+    chain["decoder"] = trained(decoder(data, chain), windows(store), folder / "decoder.pt")
+    return chain
+
+
+def test_each_stage_trains_a_step_and_logs_its_terms(chain):
+    assert all(chain[name]["moved"] for name in ("vqvae", "upper", "lower", "decoder"))
+    expected = {
+        "vqvae": {"train/loss", "train/upper/rec", "train/lower/vq", "train/upper/perplexity",
+                  "train/upper/hands", "train/lower/local_joints", "val/upper/rec",
+                  "val/lower/rec", "val/mpjpe"},
+        "upper": {"train/loss", "val/loss", "val/sample_mse"},
+        "lower": {"train/loss", "val/loss", "val/sample_mse", "val/chained_mse"},
+        "decoder": {"train/loss", "train/loss/hands", "val/loss", "val/mpjpe", "val/jitter"},
+    }  # fmt: skip
+    for name, keys in expected.items():
+        logged = chain[name]["logged"]
+        assert keys <= set(logged), (name, keys - set(logged))
+        assert all(math.isfinite(float(logged[k])) for k in keys), name
+
+
+def test_the_vqvae_loss_places_each_part_by_its_own_rotations(chain, store):
+    stage = chain["vqvae"]["stage"]
+    batch = next(iter(windows(store).train_dataloader()))
+    terms, _ = stage.loss_terms(batch)
+    parts = {"rec", "velocity", "local_joints", "vq"}
+    assert set(terms) == {f"{p}/{t}" for p in ("upper", "lower") for t in parts} | {"upper/hands"}
+    assert all(torch.isfinite(v) for v in terms.values())
+    # why the other part may stay the ground truth in its FK: it moves none of this part's joints
+    targets = batch["targets"]
+    for part, other in (("upper", "lower"), ("lower", "upper")):
+        changed = targets.clone()
+        moved = [j for j in PARTS[other] if j not in PARTS[part]]
+        changed[..., moved, :] = torch.randn_like(changed[..., moved, :])
+        joints = list(PARTS[part])
+        place = [losses.fk_positions(sixd_to_rotmat(x), stage.skeleton) for x in (targets, changed)]
+        torch.testing.assert_close(place[0][..., joints, :], place[1][..., joints, :])
+
+
+def test_the_vqvae_stage_measures_and_exports_the_latent_statistics(chain, store):
+    stage = chain["vqvae"]["stage"]
+    loaded = load_tokenizers(chain["vqvae"]["path"])
+    assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())
+    for key, value in stage.model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    assert not torch.equal(loaded.upper.latent_std, torch.ones(C))  # measured, not the default
+
+    batches = list(windows(store).train_dataloader())[:2]
+    stage.model.train()
+    stage.measure_latents(batches)
+    assert stage.model.training  # measured without dropout, then back to training
+    stage.model.eval()
+    with torch.no_grad():
+        raw = torch.cat([stage.model.lower(b["targets"], b["trackers"]).f_hat for b in batches])
+        latents = torch.cat(
+            [stage.model.lower.latent(b["targets"], b["trackers"]) for b in batches]
+        )
+    lower, frames = stage.model.lower, raw.flatten(0, 1).double()
+    torch.testing.assert_close(lower.latent_mean, frames.mean(0).float())
+    torch.testing.assert_close(
+        lower.latent_std, frames.std(0, correction=0).float(), rtol=1e-3, atol=0
+    )
+    torch.testing.assert_close(latents, (raw - lower.latent_mean) / lower.latent_std)
+
+
+def test_the_lower_denoiser_is_conditioned_on_the_upper_latent(chain, store):
+    upper, lower = load_denoiser(chain["upper"]["path"]), load_denoiser(chain["lower"]["path"])
+    assert (upper.config.cond_latent_dim, lower.config.cond_latent_dim) == (0, C)
+    stage = chain["lower"]["stage"]
+    assert stage.frozen == ("tokenizers", "upper") and not stage.upper.training
+    batch = next(iter(windows(store).train_dataloader()))
+    x0, gt_upper = stage.latents(batch)
+    tokenizers = load_tokenizers(chain["vqvae"]["path"])
+    with torch.no_grad():  # training sees the ground-truth upper latent
+        torch.testing.assert_close(
+            gt_upper, tokenizers.upper.latent(batch["targets"], batch["trackers"])
+        )
+        torch.testing.assert_close(x0, tokenizers.lower.latent(batch["targets"], batch["trackers"]))
+
+
+def test_the_decoder_trains_on_sampled_or_encoded_latents(chain, data, store):
+    batch = next(iter(windows(store).train_dataloader()))
+    denoisers = (load_denoiser(chain[part]["path"]) for part in ("upper", "lower"))
+    predictor = SagePredictor(*denoisers, load_decoder(chain["decoder"]["path"]), STEPS)
+    torch.manual_seed(3)
+    upper, lower = chain["decoder"]["stage"].latents(batch)
+    torch.manual_seed(3)
+    expected = predictor.latents(batch["trackers"])  # fresh noise from the global RNG
+    torch.testing.assert_close(upper, expected[0])
+    torch.testing.assert_close(lower, expected[1])
+    assert not torch.allclose(chain["decoder"]["stage"].latents(batch)[0], upper)
+
+    encoded = decoder(data, chain, latents="encoded")
+    tokenizers = load_tokenizers(chain["vqvae"]["path"])
+    with torch.no_grad():
+        target = tokenizers.lower.latent(batch["targets"], batch["trackers"])
+    torch.testing.assert_close(encoded.latents(batch)[1], target)
+
+
+def test_the_trained_stages_compose_into_a_predictor_for_the_evaluator(chain, store):
+    paths = [chain[name]["path"] for name in ("upper", "lower", "decoder")]
+    sage = load_sage_predictor(*paths, STEPS, seed=0)
+    trackers = torch.from_numpy(np.array(store.split("test").sequence(0)["trackers"]))
+    with torch.inference_mode():
+        windows_out = sage(trackers[:20][None].expand(4, -1, -1, -1))
+    assert windows_out.shape == (4, 20, 22, 6) and torch.isfinite(windows_out).all()
+    sage.reseed()
+    result = Evaluator(sage).evaluate(store.split("test"))
+    assert all(math.isfinite(v) for v in result.metrics.values())
+    again = Evaluator(load_sage_predictor(*paths, STEPS, seed=0)).evaluate(store.split("test"))
+    assert again.metrics == result.metrics  # the seed fixes every draw
+
+
+def test_the_refiner_trains_on_the_cached_online_sage_prediction(chain, data, store, tmp_path):
+    paths = [chain[name]["path"] for name in ("upper", "lower", "decoder")]
+    stage = SageRefinerStage(
+        TINY["refiner"], {}, {}, data, *paths, STEPS, seed=5, clip_frames=30,
+        cache_dir=str(tmp_path),
+    )  # fmt: skip
+    module = stage.datamodule(store, val_fraction=0.2)
+    result = trained(stage, module, tmp_path / "refiner.pt")
+    assert result["moved"] and {"train/loss", "val/mpjpe", "val/unrefined/mpjpe"} <= set(
+        result["logged"]
+    )
+    cached = stage.inputs.get(store, "train", module.train_sequences)
+    first = int(module.train_sequences[0])  # the generator starts from the seed on this one
+    trackers = torch.from_numpy(np.array(store.split("train").sequence(first)["trackers"]))
+    with torch.inference_mode():
+        expected = online_predict(load_sage_predictor(*paths, STEPS, seed=5), trackers)
+    torch.testing.assert_close(torch.from_numpy(np.array(cached.sequence(0)["pred6d"])), expected)
+    refiner = load_refiner(result["path"])
+    assert refiner.config.causal and refiner.config.hidden == 8
+
+
+def test_checkpoints_leave_the_frozen_networks_out_and_restore_them(chain, tmp_path):
+    stage = chain["decoder"]["stage"]
+    stage.trainer.save_checkpoint(tmp_path / "last.ckpt")
+    state = torch.load(tmp_path / "last.ckpt", weights_only=True)["state_dict"]
+    assert state and all(key.startswith("decoder.") for key in state)
+    restored = SageDecoderStage.load_from_checkpoint(tmp_path / "last.ckpt")
+    for key, value in stage.state_dict().items():
+        assert torch.equal(restored.state_dict()[key], value), key
+
+
+@pytest.mark.parametrize(
+    "part, kwargs, message",
+    [
+        ("middle", {}, "part must be one of"),
+        ("upper", {"sage_upper_path": "x.pt"}, "the upper body on none"),
+        ("upper", {"sample_steps": 0}, "1 <= steps <= 1000"),
+    ],
+)
+def test_bad_diffusion_configuration_fails_clearly(chain, data, part, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SageDiffusionStage(TINY["denoiser"], {}, {}, data, part, chain["vqvae"]["path"], **kwargs)
+
+
+def test_bad_configuration_fails_clearly(chain, data):
+    with pytest.raises(ValueError, match="the lower body conditions on the upper denoiser"):
+        SageDiffusionStage(TINY["denoiser"], {}, {}, data, "lower", chain["vqvae"]["path"])
+    with pytest.raises(ValueError, match=r"unknown model \(DenoiserConfig\) fields \['layers'\]"):
+        SageDiffusionStage({"layers": 2}, {}, {}, data, "upper", chain["vqvae"]["path"])
+    with pytest.raises(ValueError, match="latents must be one of"):
+        decoder(data, chain, latents="noise")
+    with pytest.raises(ValueError, match=r"model\.tracker_joints=4 but the data gives 3"):
+        SageVQVAEStage({**TINY["vqvae"], "tracker_joints": 4}, {}, {}, data)
+    with pytest.raises(ValueError, match="every loss term has weight 0"):
+        zero = dict.fromkeys(("rec", "velocity", "local_joints", "hands", "vq"), 0.0)
+        SageVQVAEStage(TINY["vqvae"], zero, {}, data)
+
+
+def test_the_pipeline_runs_sage_and_records_it(tmp_path):
+    cfg = compose("train", [*PIPELINE_TINY, *job_overrides(tmp_path)])
+    record = run(cfg)
+    assert record["status"] == "ok" and record["meta"]["model"] == "sage"
+    assert all(math.isfinite(v) for v in record["metrics"].values())
+    stages = ["sage_vqvae", "sage_upper", "sage_lower", "sage_decoder", "sage_refiner"]
+    assert list(record["stages"]) == stages
+    assert record["parameters"]["counted"] == sum(record["parameters"][s] for s in stages)
+
+
+def test_sage_tmt_runs_the_same_pipeline_on_tmt_part_tokenizers(tmp_path):
+    cfg = compose("train", [*PIPELINE_TINY, "ablation=sage_tmt", *job_overrides(tmp_path)])
+    assert (cfg.meta.model, cfg.meta.ablation, cfg.sage_vqvae.model.tokenizer) == (
+        "sage", "sage_tmt", "tmt",
+    )  # fmt: skip
+    record = run(cfg)
+    assert all(math.isfinite(v) for v in record["metrics"].values())
+    tokenizers = load_tokenizers(f"{record['stages']['sage_vqvae']['path']}/model.pt")
+    assert tokenizers.upper.net.config.scales == (5, 10, 20)
+
+
+@pytest.mark.slow
+def test_the_smoke_experiment_beats_the_mean_pose(tmp_path):
+    cfg = compose("train", ["model=sage", "experiment=smoke", *job_overrides(tmp_path)])
+    record = run(cfg)
+    assert all(math.isfinite(v) for v in record["metrics"].values())
+    store = prepare(cfg.data, cfg.paths.cache_dir, 1, progress=False)
+    mean_pose = MeanPosePredictor.from_split(store.split("train"))
+    baseline = Evaluator(mean_pose).evaluate(store.split("test")).metrics
+    for metric in ("mpjpe", "mpjre", "hand_pe"):
+        assert record["metrics"][metric] < baseline[metric], metric
