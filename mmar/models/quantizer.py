@@ -151,6 +151,7 @@ class MultiScaleQuantizer(nn.Module):
         self.config = config
         self.scales = config.scales
         self.num_scales = len(config.scales)
+        self.labels = tuple(str(t) for t in config.scales)  # a scale's name in the statistics
         num_phi = min(self.num_scales, config.phi_share)
         self.phis = nn.ModuleList(Phi(config.code_dim, config.phi_ratio) for _ in range(num_phi))
         self.phi_of_scale = tuple(
@@ -238,10 +239,10 @@ class MultiScaleQuantizer(nn.Module):
         # As VAR counts a code "in use": its EMA share is at least 1% of a uniform share.
         ema = self.usage_ema
         ema_used = (ema > 0) & (ema >= ema.sum(-1, keepdim=True) * 0.01 / size)
-        for k, t in enumerate(self.scales):
-            stats[f"usage/{t}"] = (counts[k] > 0).float().mean()
-            stats[f"usage_ema/{t}"] = ema_used[k].float().mean()
-            stats[f"perplexity/{t}"] = torch.special.entr(freq[k]).sum().exp()
+        for k, label in enumerate(self.labels):
+            stats[f"usage/{label}"] = (counts[k] > 0).float().mean()
+            stats[f"usage_ema/{label}"] = ema_used[k].float().mean()
+            stats[f"perplexity/{label}"] = torch.special.entr(freq[k]).sum().exp()
         return stats
 
     def _restart_dead(self, pool: Tensor) -> Tensor:

@@ -44,8 +44,14 @@ class TokenizerConfig(QuantizerConfig):
     dropout: float = 0.1
     ffn_ratio: int = 4
     decoder_trackers: bool = True
+    hierarchy: str = "temporal"  # "spatial": mmar.models.spatial.SpatialTokenizerConfig
 
     def __post_init__(self) -> None:
+        if self.hierarchy != "temporal":
+            raise ValueError(
+                f"TokenizerConfig is the temporal hierarchy, got hierarchy={self.hierarchy!r}; "
+                "the spatial one is mmar.models.spatial.SpatialTokenizerConfig"
+            )
         super().__post_init__()
         if self.scales[-1] != self.window:
             raise ValueError(
@@ -75,6 +81,7 @@ class TokenizerOutput:
     indices: list[Tensor]  # per scale [B, t_k] (continuous: latents [B, t_k, C])
     f_hat: Tensor  # [B, T, C]
     stats: dict[str, Tensor]
+    level_loss: Tensor | None = None  # the spatial hierarchy's per-level reconstructions (0-d)
 
 
 def sinusoidal_positions(length: int, dim: int) -> Tensor:
@@ -115,6 +122,8 @@ class TransformerStack(nn.Module):
 
 
 class MotionTokenizer(nn.Module):
+    quantizer_class = MultiScaleQuantizer  # built from config.quantizer_config()
+
     def __init__(self, config: TokenizerConfig):
         super().__init__()
         self.config = config
@@ -122,7 +131,7 @@ class MotionTokenizer(nn.Module):
         code_dim, width = config.code_dim, config.width
         self.encoder = TransformerStack(pose_dim, config.enc_layers, config)
         self.to_code = nn.Linear(width, code_dim)
-        self.quantizer = MultiScaleQuantizer(config.quantizer_config())
+        self.quantizer = self.quantizer_class(config.quantizer_config())
         self.tracker_proj = None
         if config.decoder_trackers:
             self.tracker_proj = nn.Linear(config.tracker_joints * config.tracker_dim, code_dim)

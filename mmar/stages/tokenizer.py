@@ -2,7 +2,8 @@
 
 Loss = ``rec`` x 6D reconstruction (the root weighted by ``root_weight``) + ``velocity`` x 6D
 velocity + ``local_joints`` x root-relative FK joints + ``hands`` x wrists of the head-aligned
-prediction against the wrist trackers + ``vq`` x the quantiser's loss. The defaults are the
+prediction against the wrist trackers + ``vq`` x the quantiser's loss (+ ``levels`` x the per-level
+reconstructions of the spatial hierarchy, ``model.hierarchy: spatial``). The defaults are the
 release's; the paper states ``rec 1, vq 0.25, local_joints 5, hands 5`` with no velocity term and an
 unweighted root (``velocity: 0, root_weight: 1``). A term whose weight is 0 is not computed.
 
@@ -25,17 +26,32 @@ from mmar.body.rotations import sixd_to_rotmat
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
 from mmar.models import MotionTokenizer, TokenizerConfig
+from mmar.models.spatial import SpatialTokenizer, SpatialTokenizerConfig
 from mmar.stages.common import check_data, export_model, load_model, with_defaults
 from mmar.utils import plain
 
 KIND = "tokenizer"
 LOSS_DEFAULTS = {
     "rec": 1.0, "root_weight": 0.2, "velocity": 10.0, "local_joints": 5.0, "hands": 5.0, "vq": 0.25,
+    "levels": 1.0,
 }  # fmt: skip
 OPTIM_DEFAULTS = {
     "lr": 1.0e-4, "weight_decay": 1.0e-4, "betas": [0.9, 0.99], "milestones": [30, 50], "gamma": 0.25,
 }  # fmt: skip
 TERMS = ("rec", "velocity", "local_joints", "hands", "vq")  # root_weight is inside rec
+# model.hierarchy -> the tokenizer's config and model classes
+HIERARCHIES = {
+    "temporal": (TokenizerConfig, MotionTokenizer),
+    "spatial": (SpatialTokenizerConfig, SpatialTokenizer),
+}
+
+
+def tokenizer_classes(hierarchy: str) -> tuple[type[TokenizerConfig], type[MotionTokenizer]]:
+    if hierarchy not in HIERARCHIES:
+        raise ValueError(
+            f"tokenizer model.hierarchy must be one of {list(HIERARCHIES)}, got {hierarchy!r}"
+        )
+    return HIERARCHIES[hierarchy]
 
 
 class Reconstruction:
@@ -68,7 +84,8 @@ class TokenizerStage(L.LightningModule):
         self.skeleton = skeleton
         self.window = int(data["window"])
         given = {"tracker_joints": len(self.tracked_joints), "window": self.window}
-        config = TokenizerConfig(**{**given, **model})
+        config_cls, model_cls = tokenizer_classes(model.get("hierarchy", "temporal"))
+        config = config_cls(**{**given, **model})
         for key, value in given.items():
             if getattr(config, key) != value:
                 raise ValueError(
@@ -76,7 +93,7 @@ class TokenizerStage(L.LightningModule):
                 )
         # a layout without the head or a wrist fails here rather than at the first step
         losses.tracker_rows(self.tracked_joints, (losses.HEAD, *GROUPS["hands"]))
-        self.model = MotionTokenizer(config)
+        self.model = model_cls(config)
         self.val_metrics = metric_collection(fps=data["fps"], prefix="val/")
         self.evaluator = Evaluator(
             Reconstruction(self.model), protocol="offline", window=self.window, fps=data["fps"],
@@ -109,6 +126,8 @@ class TokenizerStage(L.LightningModule):
                 )
         if w["vq"]:
             terms["vq"] = out.vq_loss
+        if w["levels"] and out.level_loss is not None:
+            terms["levels"] = out.level_loss
         return terms, out.stats
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
@@ -149,4 +168,8 @@ class TokenizerStage(L.LightningModule):
 
 def load_tokenizer(path: str | Path) -> MotionTokenizer:
     """The frozen tokenizer (eval mode, no gradients) of a ``model.pt`` written from :meth:`export`."""
-    return load_model(path, KIND, TokenizerConfig, MotionTokenizer)
+    # Memory-mapped, reading the config's hierarchy does not read the weights.
+    payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    config = payload.get("config") if isinstance(payload, dict) else None
+    hierarchy = config.get("hierarchy", "temporal") if isinstance(config, dict) else "temporal"
+    return load_model(path, KIND, *tokenizer_classes(hierarchy))
