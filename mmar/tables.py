@@ -67,6 +67,7 @@ MODELS = {
     ("sage", "sage_tmt"): "SAGE (TMT)",
     ("sage_tmt", "none"): "SAGE (TMT)",
     ("motionmar_appendix", "none"): "MotionMAR (appendix MAN)",
+    ("motionmar_appendix", "appendix_man"): "MotionMAR (appendix MAN)",  # sweeps/appendix
 }
 BASELINES = {"mean_pose": "Mean pose"}
 NOT_METHODS = {"ground_truth"}  # scores 0 by construction: a check of the protocol, not a method
