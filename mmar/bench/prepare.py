@@ -1,7 +1,7 @@
 """Preparation throughput (frames/s) and peak memory on the synthetic set, at several sizes.
 
-Peak memory is measured per process (the parent streams parts into memory-mapped arrays; workers hold
-one sequence) and shown for growing dataset sizes: flat figures mean memory does not grow with the data.
+Peak memory is measured per size in a fresh process (the parent streams the sequences into the
+store's files; workers hold one sequence each): flat figures mean memory does not grow with the data.
 A second figure shows that DataLoader workers map the store instead of copying it: their private
 memory after reading every training window stays far below the size of the store.
 """
@@ -17,7 +17,7 @@ from mmar.bench import peak_rss_mb
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--subjects", type=int, nargs="+", default=[8, 32], help="dataset sizes")
+    parser.add_argument("--subjects", type=int, nargs="+", default=[8, 32, 128], help="dataset sizes")
     parser.add_argument("--takes", type=int, default=8, help="takes per subject")
     parser.add_argument("--workers", type=int, default=2)
 
@@ -49,30 +49,53 @@ def _loader_private_memory(store) -> dict:
     return {"train_store_mb": store_mb, "worker_private_growth_mb": worker_mb, "batches": i + 1}
 
 
-def run(args: argparse.Namespace) -> dict:
+def _data(subjects: int, takes: int) -> dict:
+    return {
+        "name": "synthetic", "source": "synthetic", "protocol": "synthetic",
+        "tracked_joints": [15, 20, 21],
+        "synthetic": {"subjects": subjects, "takes_per_subject": takes, "seed": 1},
+    }  # fmt: skip
+
+
+def _generate(data: dict, tmp: str) -> None:
+    from mmar.data.sources import resolve_source
+
+    resolve_source(data, Path(tmp))  # the raw set first: generation is not preparation
+
+
+def _prepare(data: dict, workers: int, tmp: str) -> dict:
     from mmar.data.prepare import prepare
+
+    start = time.perf_counter()
+    store = prepare(data, tmp, workers=workers, progress=False)
+    seconds = time.perf_counter() - start
+    frames = sum(store.manifest["frames"].values())
+    return {
+        "sequences": sum(store.manifest["counts"].values()), "frames_60fps": frames,
+        "seconds": seconds, "frames_per_second": frames / seconds, **peak_rss_mb(),
+        "store": str(store.path),
+    }  # fmt: skip
+
+
+def _in_fresh_process(fn, *args):
+    """``fn(*args)`` in a new process: each size's peak memory is its own, not this process's."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def run(args: argparse.Namespace) -> dict:
+    from mmar.data.store import MotionStore
 
     runs = []
     for subjects in args.subjects:
         with tempfile.TemporaryDirectory() as tmp:
-            data = {
-                "name": "synthetic", "source": "synthetic", "protocol": "synthetic",
-                "tracked_joints": [15, 20, 21],
-                "synthetic": {"subjects": subjects, "takes_per_subject": args.takes, "seed": 1},
-            }  # fmt: skip
-            from mmar.data.sources import resolve_source
-
-            resolve_source(
-                data, Path(tmp)
-            )  # write the raw set first: generation is not preparation
-            start = time.perf_counter()
-            store = prepare(data, tmp, workers=args.workers, progress=False)
-            seconds = time.perf_counter() - start
-            frames = sum(store.manifest["frames"].values())
-            runs.append({
-                "sequences": sum(store.manifest["counts"].values()), "frames_60fps": frames,
-                "seconds": seconds, "frames_per_second": frames / seconds, **peak_rss_mb(),
-            })  # fmt: skip
+            data = _data(subjects, args.takes)
+            _in_fresh_process(_generate, data, tmp)
+            runs.append(_in_fresh_process(_prepare, data, args.workers, tmp))
+            store = MotionStore.open(Path(runs[-1].pop("store")))
             if subjects == args.subjects[-1]:
                 sharing = _loader_private_memory(store)
     return {"workers": args.workers, "runs": runs, "loader_memory_mapping": sharing}

@@ -38,38 +38,45 @@ def write_split(
 ) -> None:
     """Stream sequences (name, field arrays) into the split's concatenated arrays.
 
-    Only one sequence is in memory at a time: the outputs are memory-mapped files of the final size
-    (``total`` frames), filled in place and renamed into position when complete.
+    Only one sequence is in memory at a time: each output is a ``.npy`` header for the final size
+    (``total`` frames) followed by the sequences' bytes appended in order, then renamed into
+    position when complete. Plain appends, not a writable memory map: the map's dirty pages would
+    count as this process's resident memory and grow with the dataset.
     """
     split_dir.mkdir(parents=True, exist_ok=True)
     names, offsets, outputs, tmp_paths = [], [0], {}, {}
     try:
         for name, arrays in parts:
-            start = offsets[-1]
             length = len(next(iter(arrays.values())))
             for key, value in arrays.items():
                 if key not in outputs:
                     tmp_paths[key] = split_dir / f".{key}.npy.partial"
-                    outputs[key] = np.lib.format.open_memmap(
-                        tmp_paths[key], mode="w+", dtype=np.float32, shape=(total, *value.shape[1:])
-                    )
-                outputs[key][start : start + length] = value
+                    outputs[key] = _open_npy(tmp_paths[key], (total, *value.shape[1:]))
+                outputs[key].write(np.ascontiguousarray(value, dtype=np.float32).tobytes())
             names.append(name)
-            offsets.append(start + length)
+            offsets.append(offsets[-1] + length)
         if offsets[-1] != total:
             raise StoreError(f"{split_dir}: expected {total} frames, wrote {offsets[-1]}")
         for out in outputs.values():
-            out.flush()
-        outputs.clear()  # drop the maps before the files move into place
+            out.close()
         for key, tmp in tmp_paths.items():
             tmp.replace(split_dir / f"{key}.npy")
         with atomic_write(split_dir / "offsets.npy") as tmp:
             np.save(tmp, np.asarray(offsets, dtype=np.int64))
         write_json(split_dir / "names.json", names)
     finally:
-        outputs.clear()
+        for out in outputs.values():
+            out.close()
         for tmp in tmp_paths.values():
             tmp.unlink(missing_ok=True)
+
+
+def _open_npy(path: Path, shape: tuple[int, ...]):
+    """A float32 ``.npy`` file of ``shape`` opened after its header, for the data to be appended."""
+    out = open(path, "wb")  # closed by write_split
+    header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)), "fortran_order": False}
+    np.lib.format.write_array_header_1_0(out, {**header, "shape": shape})
+    return out
 
 
 @dataclass
