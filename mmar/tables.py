@@ -125,8 +125,14 @@ def setting_of(data: Mapping) -> str:
     """s1/s2/s3/gorp for the paper's data; other data apart, synthetic under an AMASS name too."""
     name = data.get("name") or "unknown"
     if data.get("synthetic") or data.get("source") == "synthetic":
-        return f"{name}-synthetic" if name in PAPER_SETTINGS else name
+        name = f"{name}-synthetic" if name in PAPER_SETTINGS else name
+        return f"{name}+pelvis" if _tracks_pelvis(data) else name  # S2-like, kept apart
     return PAPER_SETTINGS.get(name, name)
+
+
+def _tracks_pelvis(data: Mapping) -> bool:
+    tracked = data.get("tracked_joints")
+    return isinstance(tracked, list) and 0 in tracked
 
 
 def describe(record: Mapping) -> dict | None:

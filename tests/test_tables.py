@@ -89,6 +89,9 @@ def test_settings_keep_other_data_apart():
     )
     assert setting_of({"name": "amass_s1", "synthetic": True}) == "amass_s1-synthetic"
     assert setting_of({"name": "cmu", "source": "cmu"}) == "cmu"
+    four = {"name": "synthetic", "source": "synthetic", "tracked_joints": [0, 15, 20, 21]}
+    assert setting_of(four) == "synthetic+pelvis"  # sweeps/main_s2 at quickstart sizes
+    assert setting_of({**four, "tracked_joints": [15, 20, 21]}) == "synthetic"
 
 
 def test_seeds_are_averaged_jitter_scaled_and_compared(tmp_path):

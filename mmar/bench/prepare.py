@@ -17,7 +17,9 @@ from mmar.bench import peak_rss_mb
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--subjects", type=int, nargs="+", default=[8, 32, 128], help="dataset sizes")
+    parser.add_argument(
+        "--subjects", type=int, nargs="+", default=[8, 32, 128], help="dataset sizes"
+    )
     parser.add_argument("--takes", type=int, default=8, help="takes per subject")
     parser.add_argument("--workers", type=int, default=2)
 
