@@ -26,7 +26,7 @@ from mmar.stages.generator import (
     weigh_scales,
 )
 from mmar.stages.tokenizer import TokenizerStage
-from tests.data.helpers import write_motion
+from tests.stages.conftest import quiet_trainer
 
 TINY_TOKENIZER = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)
 TINY_MAN = dict(depth=2, width=32, heads=4)
@@ -37,35 +37,6 @@ VARIANTS = {
 }
 DECODING = {"mode": "argmax"}
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-@pytest.fixture
-def one_thread():
-    """Step times of a tiny model are dominated by thread synchronisation on a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    root = tmp_path_factory.mktemp("raw")
-    names = {"train": [f"A/s{i}/take_poses.npz" for i in range(5)], "test": ["A/t/take_poses.npz"]}
-    for split, files in names.items():
-        for i, name in enumerate(files):
-            write_motion(root / name, frames=100 + 10 * i, seed=i + 7 * (split == "test"))
-    (root / "splits").mkdir()
-    for split, files in names.items():
-        (root / "splits" / f"{split}.txt").write_text("\n".join(files) + "\n")
-    data = {"name": "toy", "source": "folder", "root": str(root), "tracked_joints": [15, 20, 21]}
-    return prepare(data, tmp_path_factory.mktemp("cache"), workers=1, progress=False)
-
-
-@pytest.fixture(scope="module")
-def data(store):
-    rest = store.manifest["skeleton"]["rest_joints"]
-    return {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": 20}
 
 
 def tokenizer_file(folder, data, variant: str = "block") -> str:
@@ -98,11 +69,7 @@ def datamodule(store, **kwargs) -> MotionDataModule:
 
 
 def trainer(**kwargs) -> L.Trainer:
-    options = dict(
-        max_epochs=2, logger=False, enable_checkpointing=False, accelerator="cpu",
-        enable_progress_bar=False, enable_model_summary=False, gradient_clip_val=2.0,
-    )  # fmt: skip
-    return L.Trainer(**{**options, **kwargs})
+    return quiet_trainer(**{"max_epochs": 2, "gradient_clip_val": 2.0, **kwargs})
 
 
 def window_batch(store, size: int = 4) -> dict[str, torch.Tensor]:

@@ -9,7 +9,6 @@ import torch
 
 from mmar import losses
 from mmar.body.rotations import sixd_to_rotmat
-from mmar.data.prepare import prepare
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
 from mmar.eval.protocol import online_predict, store_skeleton
@@ -18,7 +17,7 @@ from mmar.stages.generator import GeneratorStage, load_predictor
 from mmar.stages.refiner import LOSS_PRESETS, RefinerStage, load_refiner
 from mmar.stages.refiner_data import COMPLETE, ClipDataset, GeneratedInputs
 from mmar.stages.tokenizer import TokenizerStage
-from tests.data.helpers import write_motion
+from tests.stages.conftest import quiet_trainer
 
 TINY_TOKENIZER = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)
 TINY_MAN = dict(depth=2, width=32, heads=4)
@@ -26,26 +25,6 @@ TINY_MRN = dict(hidden=16)
 DECODING = {"mode": "soft", "tau": 2.75}
 CLIP = 30  # 11 refined frames per clip; the tiny store's sequences have 49 to 69 frames
 WINDOW = 20
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """Five training sequences of 49 to 69 frames (60 fps) and one test sequence."""
-    root = tmp_path_factory.mktemp("raw")
-    names = {"train": [f"A/s{i}/take_poses.npz" for i in range(5)], "test": ["A/t/take_poses.npz"]}
-    for split, files in names.items():
-        for i, name in enumerate(files):
-            write_motion(root / name, frames=100 + 10 * i, seed=i + 7 * (split == "test"))
-        (root / "splits").mkdir(exist_ok=True)
-        (root / "splits" / f"{split}.txt").write_text("\n".join(files) + "\n")
-    data = {"name": "toy", "source": "folder", "root": str(root), "tracked_joints": [15, 20, 21]}
-    return prepare(data, tmp_path_factory.mktemp("cache"), workers=1, progress=False)
-
-
-@pytest.fixture(scope="module")
-def data(store):
-    rest = store.manifest["skeleton"]["rest_joints"]
-    return {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": WINDOW}
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +47,7 @@ def make_stage(data, upstream, cache_dir, loss=None, model=None, clip_frames=CLI
 
 
 def trainer(**kwargs) -> L.Trainer:
-    options = dict(
-        max_epochs=2, logger=False, enable_checkpointing=False, accelerator="cpu",
-        enable_progress_bar=False, enable_model_summary=False,
-    )  # fmt: skip
-    return L.Trainer(**{**options, **kwargs})
+    return quiet_trainer(**{"max_epochs": 2, **kwargs})
 
 
 def sequence(split, index: int, key: str) -> torch.Tensor:

@@ -28,7 +28,7 @@ from mmar.stages.sage_diffusion import SageDiffusionStage
 from mmar.stages.sage_refiner import SageRefinerStage
 from mmar.stages.sage_vqvae import SageVQVAEStage
 from tests.conftest import job_overrides
-from tests.data.helpers import write_motion
+from tests.stages.conftest import quiet_trainer
 
 C = 8
 TINY = {
@@ -48,45 +48,12 @@ PIPELINE_TINY = [
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture
-def one_thread():
-    """Step times of a tiny model are dominated by thread synchronisation on a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """Five training sequences of 50 to 70 frames (60 fps) and one test sequence."""
-    root = tmp_path_factory.mktemp("raw")
-    names = {"train": [f"A/s{i}/take_poses.npz" for i in range(5)], "test": ["A/t/take_poses.npz"]}
-    (root / "splits").mkdir()
-    for split, files in names.items():
-        for i, name in enumerate(files):
-            write_motion(root / name, frames=100 + 10 * i, seed=i + 7 * (split == "test"))
-        (root / "splits" / f"{split}.txt").write_text("\n".join(files) + "\n")
-    data = {"name": "toy", "source": "folder", "root": str(root), "tracked_joints": [15, 20, 21]}
-    return prepare(data, tmp_path_factory.mktemp("cache"), workers=1, progress=False)
-
-
-@pytest.fixture(scope="module")
-def data(store):
-    rest = store.manifest["skeleton"]["rest_joints"]
-    return {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": 20}
-
-
 def windows(store) -> MotionDataModule:
     return MotionDataModule(store, windows_per_sequence=4, batch_size=8, val_fraction=0.2)
 
 
 def fit_one_step(stage: L.LightningModule, datamodule) -> L.Trainer:
-    trainer = L.Trainer(
-        max_epochs=1, limit_train_batches=1, limit_val_batches=1, logger=False,
-        enable_checkpointing=False, accelerator="cpu", enable_progress_bar=False,
-        enable_model_summary=False,
-    )  # fmt: skip
+    trainer = quiet_trainer(max_epochs=1, limit_train_batches=1, limit_val_batches=1)
     trainer.fit(stage, datamodule)
     return trainer
 

@@ -16,6 +16,7 @@ from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
 from mmar.stages import TokenizerStage, load_tokenizer
 from mmar.stages.tokenizer import Reconstruction
+from tests.stages.conftest import quiet_trainer
 
 TINY = {
     "width": 32,
@@ -56,10 +57,7 @@ def random_batch(size: int = 4, joints: int = 3) -> dict[str, torch.Tensor]:
 
 
 def trainer(**options) -> L.Trainer:
-    return L.Trainer(
-        accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-        enable_progress_bar=False, enable_model_summary=False, **options,
-    )  # fmt: skip
+    return quiet_trainer(devices=1, **options)
 
 
 def test_fit_logs_every_term_codebook_health_and_validation_metrics(store):
@@ -194,15 +192,6 @@ def score(predictor, dm: MotionDataModule, skeleton: Skeleton) -> dict[str, floa
         for batch in dm.val_dataloader():
             evaluator.update(metrics, batch)
     return {k: float(v) for k, v in metrics.compute().items()}
-
-
-@pytest.fixture
-def one_thread():
-    """Step times of a tiny model are dominated by thread synchronisation on a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_a_short_training_reconstructs_far_better_than_the_mean_pose(store, one_thread):
