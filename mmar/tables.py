@@ -191,22 +191,34 @@ def read_paper(path: Path) -> pd.DataFrame:
     return paper
 
 
+# `mmar bench <name>` -> (the method it measures, what its GFLOPs count, its (FLOPs, timings))
+BENCHES = {
+    "generator": ("MotionMAR", "MAN + decoder, the released S1 preset, soft decoding",
+                  lambda b: (b["soft"]["flops_per_window"]["man_plus_decoder"], b["soft"]["timing"])),
+    "sage": ("SAGE", "both denoisers (DDIM, 5 steps each) + decoder, the published preset",
+             lambda b: (b["flops_per_window"]["predictor"], b["timing"])),
+}  # fmt: skip
+
+
 def read_bench(path: Path) -> dict | None:
-    """GFLOPs and FPS of the released preset from ``mmar bench generator``, with the device."""
+    """GFLOPs and FPS of a method's preset from ``mmar bench generator`` or ``mmar bench sage``."""
     if not Path(path).is_file():
         return None
     try:
         bench = json.loads(Path(path).read_text())
-        soft = bench["soft"]
-        batch = min(soft["timing"], key=int)
-        gflops = soft["flops_per_window"]["man_plus_decoder"] / 1e9
-        fps = float(soft["timing"][batch]["windows_per_second"])
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{path}: not a `mmar bench generator` result ({err!r})") from err
+        kind = bench.get("benchmark", "generator")
+        method, what, figures = BENCHES[kind]
+        flops, timing = figures(bench)
+        batch = min(timing, key=int)  # batch 1: one window per output frame, as when streaming
+        fps = float(timing[batch]["windows_per_second"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        known = " or ".join(f"`mmar bench {k}`" for k in BENCHES)
+        raise ValueError(f"{path}: not a {known} result ({err!r})") from err
     device = bench.get("device") or bench.get("machine", {}).get("device", "unknown device")
     if device == "cpu":
         device = f"CPU, {bench.get('threads', '?')} threads"
-    return {"GFLOPs": gflops, "FPS": fps, "device": device, "batch": batch}
+    return {"method": method, "what": what, "GFLOPs": flops / 1e9, "FPS": fps, "device": device,
+            "batch": batch, "name": kind}  # fmt: skip
 
 
 @dataclass
@@ -247,7 +259,7 @@ def _scope(spec: Spec, setting: str, frame: pd.DataFrame) -> tuple[str, pd.DataF
 
 
 def build_table(
-    spec: Spec, setting: str, frame: pd.DataFrame, paper: pd.DataFrame, bench: dict | None = None
+    spec: Spec, setting: str, frame: pd.DataFrame, paper: pd.DataFrame, benches: dict | None = None
 ) -> Table:
     """One paper table for one setting: the paper's rows, ours under them (mean ± std) and Δ."""
     source, here, compare = _scope(spec, setting, frame)
@@ -257,8 +269,7 @@ def build_table(
     columns = [c for c in COLUMNS if published[c].ne("").any()]
     groups = here[here["status"] == "ok"].groupby("method", sort=False)
     means, stds, sizes = groups[columns].mean(), groups[columns].std(), groups.size()
-    bench = bench if spec.name == "efficiency" else None  # a row of its own, under MotionMAR
-    measured = pd.Series({c: (bench or {}).get(c) for c in columns}, dtype=float)
+    benches = (benches or {}) if spec.name == "efficiency" else {}  # rows of their own
     by_paper = {row["method"]: row for _, row in published.iterrows()}
     rank = {m: i for i, m in enumerate(spec.methods)}
     ours_only = sorted((m for m in sizes.index if m not in by_paper), key=lambda m: rank.get(m, 99))
@@ -273,14 +284,16 @@ def build_table(
             ours = means.loc[method]
             cells = [_fmt(ours[c], stds.loc[method, c]) for c in columns]
             table.rows.append([method, f"ours, n={sizes[method]}", *cells])
-        if method == "MotionMAR" and bench is not None:
+        if method in benches:
+            bench = benches[method]
+            measured = pd.Series({c: bench.get(c) for c in columns}, dtype=float)
             table.rows.append([method, f"bench, {bench['device']}", *map(_fmt, measured)])
             ours = ours.fillna(measured)
         if compare and row is not None and ours.notna().any():
             # FPS measured on another device than the paper's RTX 4090: no meaningful difference.
             deltas = [_delta(row[c], ours[c]) if c != "FPS" else "–" for c in columns]
             table.rows.append([method, "Δ ours − paper", *deltas])
-    table.notes = _notes(setting, source, columns, compare, bench)
+    table.notes = _notes(setting, source, columns, compare, list(benches.values()))
     for r in here[here["status"] != "ok"].itertuples():
         error = _one_line(r.error)
         table.notes.append(f"Failed, not in the table: {r.id} ({r.method}, seed {r.seed}): {error}")
@@ -292,7 +305,7 @@ def _one_line(text: str, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
-def _notes(setting: str, source: str, columns: list, compare: bool, bench) -> list[str]:
+def _notes(setting: str, source: str, columns: list, compare: bool, benches: list) -> list[str]:
     if setting not in PAPER_SETTINGS.values():
         label = SETTING_LABELS.get(setting, f"data {setting!r}")
         scope = (f"Ours come from {label}: NOT comparable with the paper's AMASS numbers "
@@ -305,20 +318,23 @@ def _notes(setting: str, source: str, columns: list, compare: bool, bench) -> li
     if "Jitter" in columns:
         notes.append("Jitter: ours (m/s^3, as the reference code prints it) ÷ 100 = 10^2 m/s^3.")
     if "Params_M" in columns:
-        notes.append("Params: the trained MAN with SAC + MRN; the tokenizer is not counted.")
-    if bench:
+        notes.append("Params: MotionMAR's MAN with SAC + MRN (the tokenizer not counted, as in the "
+                     "paper); SAGE's five networks, its VQ-VAEs included.")  # fmt: skip
+    for bench in benches:
         notes.append(
-            f"bench: mmar bench generator, the released S1 preset, soft decoding; GFLOPs of MAN + "
-            f"decoder per window (2 FLOPs per multiply-add); FPS = windows/s at batch "
-            f"{bench['batch']} on {bench['device']}, not the paper's RTX 4090 (no Δ)."
+            f"bench ({bench['method']}): mmar bench {bench['name']}; GFLOPs of {bench['what']} per "
+            f"window (2 FLOPs per multiply-add); FPS = windows/s at batch {bench['batch']} on "
+            f"{bench['device']}, not the paper's RTX 4090 (no Δ)."
         )
-    elif "FPS" in columns:
+    if not benches and "FPS" in columns:
         measured = ", ".join(c for c in ("GFLOPs", "FPS") if c in columns)
-        notes.append(f"{measured}: not per run; mmar bench generator measures the released preset.")
+        notes.append(
+            f"{measured}: not per run; `mmar bench generator` / `sage` measure the presets."
+        )
     return notes
 
 
-def plan(frame: pd.DataFrame, paper: pd.DataFrame, bench: dict | None = None) -> list[Table]:
+def plan(frame: pd.DataFrame, paper: pd.DataFrame, benches: dict | None = None) -> list[Table]:
     """Every table the records call for: per setting the main comparison, then each paper table
     with a record of a method of its own (a failed one too, so a sweep's gap shows; not for the
     efficiency table, which a failed run has nothing to add to)."""
@@ -332,7 +348,7 @@ def plan(frame: pd.DataFrame, paper: pd.DataFrame, bench: dict | None = None) ->
             MAIN,
             *(s for s in SPECS if set(s.wanted) & (ok if s.name == "efficiency" else every)),
         ]
-        tables += [build_table(spec, setting, frame, paper, bench) for spec in specs]
+        tables += [build_table(spec, setting, frame, paper, benches) for spec in specs]
     return tables
 
 
@@ -411,11 +427,14 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--runs", type=Path, default=RESULTS_DIR / "runs", help="records folder")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "tables", help="tables folder")
     parser.add_argument("--paper", type=Path, default=RESULTS_DIR / "paper" / "paper_results.csv")
-    parser.add_argument("--bench", type=Path, default=RESULTS_DIR / "bench" / "generator.json",
-                        help="mmar bench generator JSON for the efficiency table (when present)")  # fmt: skip
+    bench_dir = RESULTS_DIR / "bench"
+    parser.add_argument("--bench", type=Path, nargs="*",
+                        default=[bench_dir / "generator.json", bench_dir / "sage.json"],
+                        help="mmar bench generator / sage JSON for the efficiency table (those present)")  # fmt: skip
     args = parser.parse_args(argv)
     try:
-        paper, bench = read_paper(args.paper), read_bench(args.bench)
+        paper = read_paper(args.paper)
+        benches = {b["method"]: b for b in map(read_bench, args.bench) if b is not None}
         records = load_records(args.runs)
         frame = records_frame(records)
     except ValueError as err:
@@ -429,7 +448,7 @@ def cli(argv: list[str]) -> int:
     summary = (f"From {len(records)} records in {args.runs}: {len(frame) - len(failed)} ok in the "
                f"tables, {len(failed)} failed, {len(records) - len(frame)} skipped (reruns "
                f"replaced, other kinds, ground truth); paper numbers from {args.paper}.")  # fmt: skip
-    tables = plan(frame, paper, bench)
+    tables = plan(frame, paper, benches)
     index = write_tables(tables, args.out, summary, failed)
     print(f"mmar tables: {summary}")
     for table in tables:

@@ -238,6 +238,21 @@ def test_no_records_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def test_efficiency_shows_each_benchmarked_method(tmp_path):
+    train(tmp_path / "runs")
+    sage = {"benchmark": "sage", "device": "cuda", "flops_per_window": {"predictor": 4.2e9},
+            "timing": {"16": {"windows_per_second": 50.0}, "1": {"windows_per_second": 12.5}}}  # fmt: skip
+    (tmp_path / "sage.json").write_text(json.dumps(sage))
+    code = cli(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
+                "--paper", str(PAPER), "--bench", str(tmp_path / "sage.json")])  # fmt: skip
+    assert code == 0
+    path = tmp_path / "out" / "efficiency_s1.md"
+    measured = row(path, "SAGE", "bench")
+    assert (measured["GFLOPs"], measured["FPS"]) == ("4.20", "12.50")
+    assert row(path, "SAGE", "Δ")["GFLOPs"] == "+0.09"  # against the paper's 4.11
+    assert "mmar bench sage" in path.read_text()
+
+
 def test_bad_inputs_are_named(tmp_path, capsys):
     train(tmp_path / "runs")
     (tmp_path / "paper.csv").write_text("table,method,MPJPE\ns1,X,1.0\n")
@@ -246,5 +261,7 @@ def test_bad_inputs_are_named(tmp_path, capsys):
     assert "paper.csv: not the paper's results CSV" in capsys.readouterr().err
     (tmp_path / "bench.json").write_text('{"soft": {}}')
     assert cli([*args, "--bench", str(tmp_path / "bench.json")]) == 2
-    assert "bench.json: not a `mmar bench generator` result" in capsys.readouterr().err
+    assert "bench.json: not a `mmar bench generator` or `mmar bench sage` result" in (
+        capsys.readouterr().err
+    )
     assert not (tmp_path / "out").exists()

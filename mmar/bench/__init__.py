@@ -25,6 +25,7 @@ BENCHMARKS = {
     "evaluate": "mmar.bench.evaluate",
     "tokenizer": "mmar.bench.tokenizer",
     "generator": "mmar.bench.generator",
+    "sage": "mmar.bench.sage",
 }
 
 
