@@ -322,8 +322,8 @@ def _notes(setting: str, source: str, columns: list, compare: bool, benches: lis
                      "paper); SAGE's five networks, its VQ-VAEs included.")  # fmt: skip
     for bench in benches:
         notes.append(
-            f"bench ({bench['method']}): mmar bench {bench['name']}; GFLOPs of {bench['what']} per "
-            f"window (2 FLOPs per multiply-add); FPS = windows/s at batch {bench['batch']} on "
+            f"bench ({bench['method']}): mmar bench {bench['name']}; GFLOPs per window of {bench['what']}"
+            f" (2 FLOPs per multiply-add); FPS = windows/s at batch {bench['batch']} on "
             f"{bench['device']}, not the paper's RTX 4090 (no Δ)."
         )
     if not benches and "FPS" in columns:
