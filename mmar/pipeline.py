@@ -103,6 +103,7 @@ def sage_predictor(entries: Mapping[str, StageEntry], cfg: DictConfig):
     predictor = load_sage_predictor(
         entries["sage_upper"].model_file, entries["sage_lower"].model_file,
         entries["sage_decoder"].model_file, cfg.sage_decoder.sample_steps, seed=cfg.seed,
+        noise=cfg.sage_refiner.noise,
     )  # fmt: skip
     return predictor, trained_refiner(entries, "sage_refiner")
 

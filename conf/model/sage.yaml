@@ -146,6 +146,12 @@ sage_refiner:
     gamma: 0.2
   sample_steps: ${sage_upper.sample_steps}
   seed: ${seed}                 # the noise of the cached predictions it trains on
+  # How the online predictor draws each window's initial noise, for the refiner's inputs and the
+  # test (here so that the two agree). fresh: each window from its own noise, a literal per-window
+  # sampler (consecutive output frames are independent samples); shared: every window from the
+  # same noise, a deterministic map from trackers to pose. The paper does not say; at quickstart
+  # sizes shared cut Jitter 5485 -> 40 m/s^3 (GT 33) and MPJVE 55.6 -> 17.4 at equal MPJPE.
+  noise: fresh
   clip_frames: 500
   fit:
     epochs: 50

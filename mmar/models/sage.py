@@ -107,6 +107,13 @@ def check_compatible(
         raise ValueError(f"the SAGE networks do not fit together: {'; '.join(problems)}")
 
 
+# How the online predictor draws each window's initial noise (SagePredictor).
+NOISE = {
+    "fresh": "each window from its own noise (a per-window sampler; consecutive frames independent)",
+    "shared": "every window from the same noise (a deterministic map from trackers to pose)",
+}
+
+
 @torch.no_grad()
 def sample_latents(
     upper: LatentDenoiser,
@@ -114,17 +121,19 @@ def sample_latents(
     trackers: Tensor,
     steps: int = 5,
     generator: torch.Generator | None = None,
+    shared: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """The stratified sampling: the upper latent from the trackers, then the lower one from the
-    trackers and that upper latent (``[N, 20, C]`` each, DDIM in ``steps`` steps)."""
+    trackers and that upper latent (``[N, 20, C]`` each, DDIM in ``steps`` steps; ``shared``:
+    each denoiser starts every window from the same noise)."""
     training = [name for name, net in (("upper", upper), ("lower", lower)) if net.training]
     if training:
         raise RuntimeError(
             f"sample_latents: the {' and '.join(training)} denoiser is in training mode; "
             "call .eval() first"
         )
-    upper_latent = upper.sample(trackers, steps=steps, generator=generator)
-    return upper_latent, lower.sample(trackers, upper_latent, steps=steps, generator=generator)
+    upper_latent = upper.sample(trackers, None, steps, generator, shared)
+    return upper_latent, lower.sample(trackers, upper_latent, steps, generator, shared)
 
 
 class SagePredictor(nn.Module):
@@ -135,6 +144,11 @@ class SagePredictor(nn.Module):
     through it). ``seed`` fixes the initial noise: the generator is created on the first call's
     device and advances from call to call, so a run is reproducible as a whole (:meth:`reseed`
     starts it again); ``None`` draws from the global RNG.
+
+    ``noise`` (see :data:`NOISE`): ``fresh`` starts each window's DDIM from its own noise, so
+    consecutive windows of the online protocol are independent samples and their last frames
+    jitter; ``shared`` starts every window, of every call, from the same noise (drawn from
+    ``seed``, 0 if None), which makes the predictor a deterministic map from trackers to pose.
     """
 
     def __init__(
@@ -144,11 +158,14 @@ class SagePredictor(nn.Module):
         decoder: FullBodyDecoder,
         steps: int = 5,
         seed: int | None = None,
+        noise: str = "fresh",
     ):
         super().__init__()
         check_compatible(upper, lower, decoder)
+        if noise not in NOISE:
+            raise ValueError(f"SagePredictor: noise must be one of {list(NOISE)}, got {noise!r}")
         self.upper, self.lower, self.decoder = upper, lower, decoder
-        self.steps, self.seed = steps, seed
+        self.steps, self.seed, self.noise = steps, seed, noise
         self._generator: torch.Generator | None = None
 
     @property
@@ -167,6 +184,8 @@ class SagePredictor(nn.Module):
         self._generator = None
 
     def _draws(self, device: torch.device) -> torch.Generator | None:
+        if self.noise == "shared":  # the same draws at every call
+            return torch.Generator(device).manual_seed(0 if self.seed is None else self.seed)
         if self.seed is None:
             return None
         if self._generator is None or self._generator.device != device:
@@ -176,7 +195,8 @@ class SagePredictor(nn.Module):
     def latents(self, trackers: Tensor) -> tuple[Tensor, Tensor]:
         """The sampled ``(upper, lower)`` latents ``[N, 20, C]`` of the windows."""
         generator = self._draws(trackers.device)
-        return sample_latents(self.upper, self.lower, trackers, self.steps, generator)
+        shared = self.noise == "shared"
+        return sample_latents(self.upper, self.lower, trackers, self.steps, generator, shared)
 
     def forward(self, trackers: Tensor) -> Tensor:
         return self.decoder(*self.latents(trackers), trackers)

@@ -77,10 +77,15 @@ def ddim_sample(
     shape: tuple[int, ...],
     steps: int,
     generator: torch.Generator | None = None,
+    shared: bool = False,
 ) -> Tensor:
-    """Deterministic DDIM (eta = 0) from noise drawn with ``generator`` (global RNG if None)."""
+    """Deterministic DDIM (eta = 0) from noise drawn with ``generator`` (global RNG if None);
+    ``shared``: one initial noise for every sample of the batch."""
     device = alpha_bar.device
-    x = torch.randn(shape, generator=generator, device=device)
+    if shared:
+        x = torch.randn((1, *shape[1:]), generator=generator, device=device).expand(shape)
+    else:
+        x = torch.randn(shape, generator=generator, device=device)
     timesteps = ddim_timesteps(len(alpha_bar), steps)
     for t, t_next in zip(timesteps, [*timesteps[1:], None], strict=True):
         x0 = denoise(x, torch.full((shape[0],), t, device=device, dtype=torch.long))
@@ -233,10 +238,11 @@ class LatentDenoiser(nn.Module):
         upper: Tensor | None = None,
         steps: int = 5,
         generator: torch.Generator | None = None,
+        shared: bool = False,
     ) -> Tensor:
-        """A latent ``[B, T, C]`` for the windows' trackers by DDIM in ``steps`` steps."""
+        """A latent ``[B, T, C]`` for the windows' trackers by DDIM in ``steps`` steps
+        (``shared``: every window from the same initial noise)."""
         shape = (len(trackers), self.config.window, self.config.latent_dim)
         context = self.context(trackers, upper)
-        return ddim_sample(
-            lambda x_t, t: self.denoise(x_t, t, context), self.alpha_bar, shape, steps, generator
-        )
+        denoise = lambda x_t, t: self.denoise(x_t, t, context)  # noqa: E731
+        return ddim_sample(denoise, self.alpha_bar, shape, steps, generator, shared)

@@ -78,11 +78,12 @@ def load_sage_predictor(
     decoder_path: str | Path,
     steps: int = 5,
     seed: int | None = None,
+    noise: str = "fresh",
 ) -> SagePredictor:
     """The SAGE predictor of three trained stages' model files (all frozen)."""
     return SagePredictor(
         load_denoiser(upper_path), load_denoiser(lower_path), load_decoder(decoder_path), steps,
-        seed,
+        seed, noise,
     )  # fmt: skip
 
 

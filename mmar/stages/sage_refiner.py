@@ -31,18 +31,19 @@ class SageInputs(PredictedInputs):
         window: int = 20,
         cache_dir: str | Path | None = None,
         batch_windows: int = GENERATE_BATCH_WINDOWS,
+        noise: str = "fresh",
     ) -> None:
         files = {"decoder": decoder_path, "upper": upper_path, "lower": lower_path}
         super().__init__(files, window, cache_dir, batch_windows)
-        self.steps, self.seed = steps, seed
+        self.steps, self.seed, self.noise = steps, seed, noise
 
     def settings(self) -> dict:
-        return {"sample_steps": self.steps, "seed": self.seed}
+        return {"sample_steps": self.steps, "seed": self.seed, "noise": self.noise}
 
     def predictor(self) -> SagePredictor:
         files = self.model_files
         return load_sage_predictor(
-            files["upper"], files["lower"], files["decoder"], self.steps, self.seed
+            files["upper"], files["lower"], files["decoder"], self.steps, self.seed, self.noise
         )
 
     def sizes(self, predictor: SagePredictor) -> tuple[int, int]:
@@ -63,6 +64,7 @@ class SageRefinerStage(BaseRefinerStage):
         seed: int = 0,
         clip_frames: int = 500,
         cache_dir: str | None = None,
+        noise: str = "fresh",
     ):
         model, loss, optim, data = map(plain, (model, loss, optim, data))
         super().__init__(model, loss, optim, data, clip_frames)
@@ -70,7 +72,9 @@ class SageRefinerStage(BaseRefinerStage):
         self.save_hyperparameters({
             "model": model, "loss": loss, "optim": optim, "data": data,
             "sage_upper_path": paths[0], "sage_lower_path": paths[1], "sage_decoder_path": paths[2],
-            "sample_steps": sample_steps, "seed": seed, "clip_frames": clip_frames,
+            "sample_steps": sample_steps, "seed": seed, "clip_frames": clip_frames, "noise": noise,
             "cache_dir": None if cache_dir is None else str(cache_dir),
         })  # fmt: skip
-        self.inputs = SageInputs(*paths, sample_steps, seed, self.window, cache_dir)
+        self.inputs = SageInputs(
+            *paths, sample_steps, seed, self.window, cache_dir, noise=noise
+        )  # the test predictor's noise (pipeline: sage_refiner.noise), so it refines what it gets

@@ -256,6 +256,23 @@ def test_the_predictor_is_reproducible_from_its_seed():
         assert not torch.allclose(predictor(seed=1)(trackers), first)
 
 
+def test_shared_noise_makes_the_predictor_a_deterministic_map_of_the_trackers():
+    _, trackers = windows(2)
+    same = trackers[:1].expand(3, -1, -1, -1)  # one window three times in a batch
+    fresh, shared = predictor(), predictor()
+    shared.noise = "shared"
+    with torch.no_grad():
+        apart = fresh(same)
+        assert not torch.allclose(apart[0], apart[1])  # each window its own noise
+        together = shared(same)
+        # equal up to float reassociation across batch rows (measured 3e-6 apart)
+        torch.testing.assert_close(together[0], together[2], atol=1e-5, rtol=0)
+        torch.testing.assert_close(shared(same), together, atol=0, rtol=0)  # every call alike
+        torch.testing.assert_close(shared(trackers[:1])[0], together[0], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="noise must be one of"):
+        SagePredictor(shared.upper, shared.lower, shared.decoder, noise="per-sequence")
+
+
 def test_networks_that_do_not_chain_fail_clearly():
     upper, lower = denoisers()
     wide = FullBodyDecoder(FullBodyDecoderConfig(latent_dim=2 * C, width=16, heads=2, layers=1))

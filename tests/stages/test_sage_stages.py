@@ -267,6 +267,14 @@ def test_the_pipeline_runs_sage_and_records_it(tmp_path):
     assert record["parameters"]["counted"] == sum(record["parameters"][s] for s in stages)
 
 
+def test_shared_noise_retrains_only_the_refiner_and_steadies_the_test_motion(tmp_path):
+    fresh = run(compose("train", [*PIPELINE_TINY, *job_overrides(tmp_path)]))
+    cfg = compose("train", [*PIPELINE_TINY, "sage_refiner.noise=shared", *job_overrides(tmp_path)])
+    shared = run(cfg)
+    assert [s for s, e in shared["stages"].items() if not e["cached"]] == ["sage_refiner"]
+    assert shared["metrics"]["jitter"] < fresh["metrics"]["jitter"]
+
+
 def test_sage_tmt_runs_the_same_pipeline_on_tmt_part_tokenizers(tmp_path):
     cfg = compose("train", [*PIPELINE_TINY, "ablation=sage_tmt", *job_overrides(tmp_path)])
     assert (cfg.meta.model, cfg.meta.ablation, cfg.sage_vqvae.model.tokenizer) == (
