@@ -30,7 +30,7 @@ from mmar.data.calibration import CalibrationConfig, DeviceReader, OffsetFit, fi
 from mmar.data.device import DEVICE_JOINTS, get_adapter, save_device_sequence
 from mmar.data.gorp_sim import DeviceSimConfig, simulate
 from mmar.data.protocols import ProtocolError, SplitLists, validate_splits
-from mmar.data.sources import ResolvedSource, resolve_source
+from mmar.data.sources import ResolvedSource, data_dir, resolve_source
 from mmar.utils import stable_hash, write_json
 
 log = logging.getLogger(__name__)
@@ -121,11 +121,7 @@ def _with_reader(data: Mapping[str, Any], source: ResolvedSource, cache: Path) -
 
 
 def gorp_source(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
-    if not data.get("device_dir"):
-        raise ProtocolError("data.device_dir is not set: the folder of device recordings")
-    root = Path(data["device_dir"]).expanduser().resolve()
-    if not root.is_dir():
-        raise ProtocolError(f"data.device_dir={root}: no such directory")
+    root = data_dir(data, "device_dir", "the folder of device recordings")
     lists = device_lists(root, data.get("split_dir"))
     return _with_reader(data, ResolvedSource(root, lists, data.get("protocol", "gorp")), cache)
 

@@ -39,16 +39,20 @@ class ResolvedSource:
     reader: Any = None
 
 
+def data_dir(data: Mapping[str, Any], key: str, what: str) -> Path:
+    """The folder ``data[key]``, resolved; a clear error when it is not set (``what`` it should
+    hold) or does not exist."""
+    if not data.get(key):
+        raise ProtocolError(f"data.{key} is not set: {what}")
+    folder = Path(data[key]).expanduser().resolve()
+    if not folder.is_dir():
+        raise ProtocolError(f"data.{key}={folder}: no such directory")
+    return folder
+
+
 def _amass(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
-    root = data.get("amass_root")
-    if not root:
-        raise ProtocolError(
-            f"data.amass_root is not set: point it at the unpacked AMASS 'SMPL+H G' folder "
-            f"(the one holding {', '.join(['CMU', 'BioMotionLab_NTroje', 'MPI_HDM05'])}, ...)"
-        )
-    root = Path(root).expanduser().resolve()
-    if not root.is_dir():
-        raise ProtocolError(f"data.amass_root={root}: no such directory")
+    where = "point it at the unpacked AMASS 'SMPL+H G' folder (the one holding CMU, "
+    root = data_dir(data, "amass_root", where + "BioMotionLab_NTroje, MPI_HDM05, ...)")
     return ResolvedSource(
         root, read_protocol(data.get("split_dir"), data["protocol"]), data["protocol"]
     )
@@ -63,11 +67,7 @@ def folder_lists(root: Path, split_dir: str | Path | None = None) -> SplitLists:
 
 def _folder(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
     """Any folder of AMASS-format npz files with its own split lists (a user's own captures)."""
-    if not data.get("root"):
-        raise ProtocolError("data.root is not set: the folder of AMASS-format .npz files")
-    root = Path(data["root"]).expanduser().resolve()
-    if not root.is_dir():
-        raise ProtocolError(f"data.root={root}: no such directory")
+    root = data_dir(data, "root", "the folder of AMASS-format .npz files")
     return ResolvedSource(
         root, folder_lists(root, data.get("split_dir")), data.get("protocol", "folder")
     )
@@ -98,11 +98,7 @@ def _cmu(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
     """
     from mmar.data import bvh
 
-    if not data.get("bvh_dir"):
-        raise ProtocolError("data.bvh_dir is not set: a folder of BVH files (../shared/mocap/cmu)")
-    folder = Path(data["bvh_dir"]).expanduser().resolve()
-    if not folder.is_dir():
-        raise ProtocolError(f"data.bvh_dir={folder}: no such directory")
+    folder = data_dir(data, "bvh_dir", "a folder of BVH files (../shared/mocap/cmu)")
     files = sorted(p for p in folder.rglob("*") if p.suffix.lower() == ".bvh" and p.is_file())
     if not files:
         raise ProtocolError(f"data.bvh_dir={folder}: no .bvh files (searched recursively)")
