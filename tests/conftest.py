@@ -60,6 +60,9 @@ def _deterministic(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb"))
 
 
+# The TMT tokenizer's model section at test size (width 32, one layer each way, 16 codes of 8).
+TINY_TOKENIZER = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)
+
 # Seconds-scale pipeline runs for tests of plumbing (not quality): experiment=smoke shrunk further.
 TINY_STAGES = [
     "experiment=smoke",

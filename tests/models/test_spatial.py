@@ -27,9 +27,8 @@ from mmar.stages.generator import man_config
 from mmar.stages.tokenizer import tokenizer_classes
 from mmar.utils import plain
 from tests.conftest import TINY as TINY_RUN
-from tests.conftest import job_overrides
+from tests.conftest import TINY_TOKENIZER, job_overrides
 
-TINY = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)
 # The issue's levels: root, torso, limbs, hands.
 ISSUE_LEVELS = (
     (0,),
@@ -41,7 +40,7 @@ SPAN = 20  # every level has one token per frame of the window
 
 
 def make(**overrides) -> SpatialTokenizer:
-    return SpatialTokenizer(SpatialTokenizerConfig(**{**TINY, **overrides}))
+    return SpatialTokenizer(SpatialTokenizerConfig(**{**TINY_TOKENIZER, **overrides}))
 
 
 def window(batch: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,7 +90,7 @@ def test_levels_may_name_groups_or_list_joints():
 )
 def test_bad_spatial_configs_are_named(overrides, match):
     with pytest.raises(ValueError, match=match):
-        SpatialTokenizerConfig(**{**TINY, **overrides})
+        SpatialTokenizerConfig(**{**TINY_TOKENIZER, **overrides})
 
 
 def test_the_temporal_config_and_the_stage_point_at_the_right_hierarchy():
@@ -172,7 +171,7 @@ def test_the_level_loss_scores_each_coarse_level_on_its_own_joints_only():
 def test_the_stage_builds_exports_and_reloads_the_spatial_tokenizer(tmp_path, skeleton):
     data = {"tracked_joints": [15, 20, 21], "rest_joints": skeleton.rest_joints.tolist(),
             "fps": 60, "window": 20}  # fmt: skip
-    model = {**TINY, "hierarchy": "spatial", "levels": ["root", "torso", "limbs", "hands"],
+    model = {**TINY_TOKENIZER, "hierarchy": "spatial", "levels": ["root", "torso", "limbs", "hands"],
              "scales": [20, 20, 20, 20]}  # fmt: skip
     stage = TokenizerStage(model, {}, {}, data).eval()
     assert isinstance(stage.model, SpatialTokenizer)

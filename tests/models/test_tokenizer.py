@@ -10,20 +10,13 @@ import torch.nn.functional as F
 
 from mmar.models import MotionTokenizer, TokenizerConfig
 from mmar.models.tokenizer import sinusoidal_positions
+from tests.conftest import TINY_TOKENIZER
 
 SCHEDULES = [(5, 10, 20), (10, 20), (2, 5, 10, 20), (20,)]
-TINY = {
-    "width": 32,
-    "heads": 2,
-    "enc_layers": 1,
-    "dec_layers": 1,
-    "code_dim": 8,
-    "codebook_size": 16,
-}
 
 
 def make(**overrides) -> MotionTokenizer:
-    return MotionTokenizer(TokenizerConfig(**{**TINY, **overrides}))
+    return MotionTokenizer(TokenizerConfig(**{**TINY_TOKENIZER, **overrides}))
 
 
 def window(batch: int = 2, joints: int = 3) -> tuple[torch.Tensor, torch.Tensor]:

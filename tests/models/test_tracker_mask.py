@@ -8,8 +8,8 @@ import torch
 from mmar.data.device import with_mask
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
+from tests.conftest import TINY_TOKENIZER
 
-TOKENIZER = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)
 MAN = dict(depth=1, width=32, heads=4, vocab_size=16, code_dim=8, cond_dropout=0.0)
 
 
@@ -24,7 +24,7 @@ def _batch(lost: bool) -> dict[str, torch.Tensor]:
 
 
 def test_the_mask_channel_changes_what_the_models_see():
-    tokenizer = MotionTokenizer(TokenizerConfig(**TOKENIZER, tracker_dim=19)).eval()
+    tokenizer = MotionTokenizer(TokenizerConfig(**TINY_TOKENIZER, tracker_dim=19)).eval()
     man = MotionAutoregressiveNetwork(MANConfig(**MAN, tracker_dim=19)).eval()
     motion = torch.randn(2, 20, 22, 6)
     inputs = torch.randn(2, man.config.length - man.config.num_start, 8)
@@ -35,7 +35,7 @@ def test_the_mask_channel_changes_what_the_models_see():
 
 
 def test_a_model_of_one_width_refuses_the_other():
-    tokenizer = MotionTokenizer(TokenizerConfig(**TOKENIZER, tracker_dim=19))
+    tokenizer = MotionTokenizer(TokenizerConfig(**TINY_TOKENIZER, tracker_dim=19))
     man = MotionAutoregressiveNetwork(MANConfig(**MAN))
     batch = _batch(True)
     with pytest.raises(ValueError, match=r"trackers \[B, 20, 3, 19\]"):

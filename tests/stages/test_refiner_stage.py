@@ -17,9 +17,9 @@ from mmar.stages.generator import GeneratorStage, load_predictor
 from mmar.stages.refiner import LOSS_PRESETS, RefinerStage, load_refiner
 from mmar.stages.refiner_data import COMPLETE, ClipDataset, GeneratedInputs
 from mmar.stages.tokenizer import TokenizerStage
+from tests.conftest import TINY_TOKENIZER
 from tests.stages.conftest import quiet_trainer
 
-TINY_TOKENIZER = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)
 TINY_MAN = dict(depth=2, width=32, heads=4)
 TINY_MRN = dict(hidden=16)
 DECODING = {"mode": "soft", "tau": 2.75}

@@ -16,16 +16,9 @@ from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
 from mmar.stages import TokenizerStage, load_tokenizer
 from mmar.stages.tokenizer import Reconstruction
+from tests.conftest import TINY_TOKENIZER
 from tests.stages.conftest import quiet_trainer
 
-TINY = {
-    "width": 32,
-    "heads": 2,
-    "enc_layers": 1,
-    "dec_layers": 1,
-    "code_dim": 8,
-    "codebook_size": 16,
-}
 SYNTHETIC = {"subjects": 4, "takes_per_subject": 5, "seconds": [2.0, 4.0], "seed": 0}
 TERMS = ("rec", "velocity", "local_joints", "hands", "vq")
 
@@ -46,7 +39,9 @@ def data_section(tracked=(15, 20, 21), rest_joints=None) -> dict:
 
 def stage_for(store=None, loss=None, optim=None, tracked=(15, 20, 21), **model) -> TokenizerStage:
     rest = store.manifest["skeleton"]["rest_joints"] if store is not None else None
-    return TokenizerStage({**TINY, **model}, loss or {}, optim or {}, data_section(tracked, rest))
+    return TokenizerStage(
+        {**TINY_TOKENIZER, **model}, loss or {}, optim or {}, data_section(tracked, rest)
+    )
 
 
 def random_batch(size: int = 4, joints: int = 3) -> dict[str, torch.Tensor]:
@@ -131,7 +126,9 @@ def test_bad_configuration_is_named(kwargs, message):
 
 def test_missing_data_keys_are_named():
     with pytest.raises(ValueError, match="data lacks"):
-        TokenizerStage(TINY, {}, {}, {"tracked_joints": [15, 20, 21], "fps": 60, "window": 20})
+        TokenizerStage(
+            TINY_TOKENIZER, {}, {}, {"tracked_joints": [15, 20, 21], "fps": 60, "window": 20}
+        )
 
 
 class LearningRates(L.Callback):
