@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from mmar.body import NUM_JOINTS
 from mmar.data.features import TRACKER_DIM
+from mmar.models.checks import check_heads, check_sizes
 from mmar.models.sage_diffusion import LatentDenoiser
 from mmar.models.tokenizer import ROT6D, TransformerStack
 
@@ -42,14 +43,9 @@ class FullBodyDecoderConfig:
     dropout: float = 0.1
 
     def __post_init__(self) -> None:
-        if self.heads < 1 or self.width % self.heads:
-            raise ValueError(
-                f"FullBodyDecoderConfig: width {self.width} must be a multiple of heads {self.heads}"
-            )
-        sizes = ("latent_dim", "tracker_joints", "tracker_dim", "window", "layers", "ffn_ratio")
-        small = {name: getattr(self, name) for name in sizes if getattr(self, name) < 1}
-        if small:
-            raise ValueError(f"FullBodyDecoderConfig: sizes must be >= 1, got {small}")
+        check_heads(self)
+        check_sizes(self, ("latent_dim", "tracker_joints", "tracker_dim", "window", "layers",
+                           "ffn_ratio"))  # fmt: skip
 
 
 class FullBodyDecoder(nn.Module):

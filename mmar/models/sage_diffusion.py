@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mmar.data.features import TRACKER_DIM
+from mmar.models.checks import check_heads, check_sizes
 from mmar.models.man import modulate
 from mmar.models.tokenizer import sinusoidal_positions
 
@@ -111,16 +112,12 @@ class DenoiserConfig:
     train_steps: int = 1000
 
     def __post_init__(self) -> None:
-        if self.heads < 1 or self.width % self.heads:
+        check_heads(self)
+        check_sizes(self, ("latent_dim", "tracker_joints", "tracker_dim", "window", "depth",
+                           "train_steps"))  # fmt: skip
+        if self.cond_latent_dim < 0:
             raise ValueError(
-                f"DenoiserConfig: width {self.width} must be a multiple of heads {self.heads}"
-            )
-        sizes = ("latent_dim", "tracker_joints", "tracker_dim", "window", "depth", "train_steps")
-        small = {name: getattr(self, name) for name in sizes if getattr(self, name) < 1}
-        if small or self.cond_latent_dim < 0:
-            raise ValueError(
-                f"DenoiserConfig: sizes must be >= 1 and cond_latent_dim >= 0, got "
-                f"{small or self.cond_latent_dim}"
+                f"DenoiserConfig: cond_latent_dim must be >= 0, got {self.cond_latent_dim}"
             )
 
 

@@ -32,6 +32,7 @@ from torch import Tensor, nn
 
 from mmar.body import GROUPS, NUM_JOINTS
 from mmar.data.features import TRACKER_DIM
+from mmar.models.checks import check_heads, check_sizes
 from mmar.models.tokenizer import (
     ROT6D,
     MotionTokenizer,
@@ -75,17 +76,13 @@ class SageTokenizerConfig:
             raise ValueError(
                 f"SageTokenizerConfig.tokenizer must be one of {TOKENIZERS}, got {self.tokenizer!r}"
             )
-        if self.heads < 1 or self.width % self.heads:
+        check_heads(self)
+        check_sizes(self, ("tracker_joints", "tracker_dim", "window", "enc_layers", "dec_layers",
+                           "ffn_ratio", "code_dim", "codebook_size"))  # fmt: skip
+        if self.beta < 0 or self.restart_after < 0:
             raise ValueError(
-                f"SageTokenizerConfig: width {self.width} must be a multiple of heads {self.heads}"
-            )
-        sizes = ("tracker_joints", "tracker_dim", "window", "enc_layers", "dec_layers",
-                 "ffn_ratio", "code_dim", "codebook_size")  # fmt: skip
-        small = {name: getattr(self, name) for name in sizes if getattr(self, name) < 1}
-        if small or self.beta < 0 or self.restart_after < 0:
-            raise ValueError(
-                "SageTokenizerConfig: sizes must be >= 1 and beta, restart_after >= 0, got "
-                f"{small or (self.beta, self.restart_after)}"
+                "SageTokenizerConfig: beta and restart_after must be >= 0, got "
+                f"{self.beta}, {self.restart_after}"
             )
 
     def tmt_config(self, num_joints: int) -> TokenizerConfig:

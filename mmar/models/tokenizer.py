@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from mmar.data.features import TRACKER_DIM
+from mmar.models.checks import check_heads, check_sizes
 from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
 
 ROT6D = 6
@@ -58,17 +59,9 @@ class TokenizerConfig(QuantizerConfig):
                 f"TokenizerConfig: the finest scale must be the window {self.window}, "
                 f"got scales {self.scales}"
             )
-        if self.heads < 1 or self.width % self.heads:
-            raise ValueError(
-                f"TokenizerConfig: width {self.width} must be a multiple of heads {self.heads}"
-            )
-        for field in (
-            "num_joints", "tracker_joints", "tracker_dim", "enc_layers", "dec_layers", "ffn_ratio",
-        ):  # fmt: skip
-            if getattr(self, field) < 1:
-                raise ValueError(
-                    f"TokenizerConfig.{field} must be >= 1, got {getattr(self, field)}"
-                )
+        check_heads(self)
+        check_sizes(self, ("num_joints", "tracker_joints", "tracker_dim", "enc_layers",
+                           "dec_layers", "ffn_ratio"))  # fmt: skip
 
     def quantizer_config(self) -> QuantizerConfig:
         return QuantizerConfig(**{f.name: getattr(self, f.name) for f in fields(QuantizerConfig)})

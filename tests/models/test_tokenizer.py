@@ -122,6 +122,10 @@ def test_bad_configs_and_inputs_are_named():
         TokenizerConfig(scales=(5, 10))
     with pytest.raises(ValueError, match="multiple of heads"):
         TokenizerConfig(width=30, heads=4)
+    with pytest.raises(
+        ValueError, match=r"TokenizerConfig: sizes must be >= 1, got \{'dec_layers': 0\}"
+    ):
+        TokenizerConfig(dec_layers=0)
     tokenizer = make()
     with pytest.raises(ValueError, match=r"expected motion \[B, 20, 22, 6\]"):
         tokenizer.encode(torch.zeros(1, 20, 132))
