@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> dict:
             data = _data(subjects, args.takes)
             _in_fresh_process(_generate, data, tmp)
             runs.append(_in_fresh_process(_prepare, data, args.workers, tmp))
-            store = MotionStore.open(Path(runs[-1].pop("store")))
+            store = Path(runs[-1].pop("store"))
             if subjects == args.subjects[-1]:
-                sharing = _loader_private_memory(store)
+                sharing = _loader_private_memory(MotionStore.open(store))
     return {"workers": args.workers, "runs": runs, "loader_memory_mapping": sharing}
