@@ -8,6 +8,8 @@ defaults:
   - trainer: cpu
   - logger: csv
   - experiment: quickstart
+  - recipe: release     # release | paper: where the paper states other settings than the code
+  - weights: trained    # trained | official: the release's weights (mmar import-official)
   - ablation: none
 
 seed: 0
@@ -19,6 +21,7 @@ meta:   # labels for records and tables; each group file sets its own
   model: motionmar
   experiment: null
   ablation: none
+  recipe: release      # conf/recipe
   sweep: null          # sweep files set it; W&B groups a sweep's runs by it
 
 paths:
@@ -34,7 +37,7 @@ prepare:
 tokenizer:
   _target_: mmar.stages.tokenizer.TokenizerStage
   model: ???           # conf/model
-  loss:                # the release's weights; the paper states 1.0 / 0.25 / 5 / 5 (conf/experiment/paper_losses)
+  loss:                # the release's weights; the paper's 1.0 / 0.25 / 5 / 5: recipe=paper
     rec: 1.0
     root_weight: 0.2
     velocity: 10.0
@@ -55,6 +58,7 @@ tokenizer:
     val_every: 1                # validate every n epochs
     log_every: 10               # log training metrics every n steps
     checkpoint_every_steps: null   # null: checkpoint (for resuming) at every epoch's end
+    precision: 32-true          # the release trains the VQ-VAE in fp32 whatever the trainer (null: the trainer's)
 
 generator:
   _target_: mmar.stages.generator.GeneratorStage
@@ -72,7 +76,6 @@ generator:
   decoding:                     # also the test decoding; S1 release: soft, tau 2.75 (S2/S3: 1.0)
     mode: soft
     tau: 2.75
-    temperature: 1.0
     top_k: 0
     top_p: 1.0
     guidance: 1.0

@@ -37,13 +37,14 @@ SHARED_FIELDS = {
 class Decoding:
     """How MAN's outputs become codes: ``mode`` argmax | sample | soft (see the quantiser).
 
-    ``tau`` is the soft-decoding temperature, ``temperature``/``top_k``/``top_p`` shape sampling
-    (``top_k`` also masks soft decoding), ``guidance`` is the classifier-free scale (1: none).
+    ``tau`` is the temperature of both soft decoding and sampling (the release's one knob:
+    ``softmax(logits / tau)`` over the ``top_k`` largest logits); ``top_p`` (nucleus sampling, an
+    extra of ours) applies to sampling only; ``guidance`` is the classifier-free scale
+    ``uncond + g (cond - uncond)``, constant over scales as released (1: none, no second pass).
     """
 
     mode: str = "soft"
     tau: float = 2.75
-    temperature: float = 1.0
     top_k: int = 0
     top_p: float = 1.0
     guidance: float = 1.0
@@ -51,11 +52,10 @@ class Decoding:
     def __post_init__(self) -> None:
         if self.mode not in DECODE_MODES:
             raise ValueError(f"decoding.mode must be one of {DECODE_MODES}, got {self.mode!r}")
-        if self.tau <= 0 or self.temperature <= 0 or self.top_k < 0 or not 0 < self.top_p <= 1:
+        if self.tau <= 0 or self.top_k < 0 or not 0 < self.top_p <= 1:
             raise ValueError(
-                "decoding: need tau > 0, temperature > 0, top_k >= 0 and 0 < top_p <= 1, got "
-                f"tau={self.tau}, temperature={self.temperature}, top_k={self.top_k}, "
-                f"top_p={self.top_p}"
+                "decoding: need tau > 0, top_k >= 0 and 0 < top_p <= 1, got "
+                f"tau={self.tau}, top_k={self.top_k}, top_p={self.top_p}"
             )
 
     @classmethod
@@ -134,7 +134,7 @@ class MotionMARPredictor(nn.Module):
         d = self.decoding
         return self.man.generate(
             trackers, self.tokenizer.quantizer, mode=d.mode, tau=d.tau,
-            temperature=d.temperature, top_k=d.top_k, top_p=d.top_p, guidance=d.guidance,
+            top_k=d.top_k, top_p=d.top_p, guidance=d.guidance,
             generator=self._draws(trackers.device),
         )  # fmt: skip
 

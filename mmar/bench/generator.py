@@ -48,16 +48,10 @@ def decoder_params(tokenizer: MotionTokenizer) -> int:
 
 
 def flops(fn, *args) -> int:
-    """FLOPs of ``fn(*args)``. The fused inference kernel of ``nn.TransformerEncoderLayer`` is
-    invisible to the counter, so counting runs the layer's plain path (the same products)."""
+    """FLOPs of ``fn(*args)`` (``torch.utils.flop_counter``)."""
     counter = FlopCounterMode(display=False)
-    fastpath = torch.backends.mha.get_fastpath_enabled()
-    torch.backends.mha.set_fastpath_enabled(False)
-    try:
-        with counter:
-            fn(*args)
-    finally:
-        torch.backends.mha.set_fastpath_enabled(fastpath)
+    with counter:
+        fn(*args)
     return counter.get_total_flops()
 
 

@@ -3,8 +3,8 @@
 A VAR-style GPT-2 transformer over the ``L = sum(t_k)`` token positions of all scales, conditioned
 through AdaLN on the SAC condition. Sequence layout in block mode, scales (5, 10, 20), L = 35:
 
-- positions 0..4: the start token (the AdaLN condition, as VAR's sos) + a learned start position
-  embedding;
+- positions 0..4: the learned start token + a learned start position embedding (the release's
+  ``sos_token + pos_start``; the AdaLN condition is the start token plus the pooled SAC features);
 - positions 5..14: Linear(code -> width) of the cumulative f_hat of scale 1 resampled to 10, and
   positions 15..34 the same for scales <= 2 resampled to 20 (``quantizer.next_scale_inputs``);
 - every position adds its position and level embeddings and its scale's SAC features.
@@ -16,9 +16,10 @@ prediction: position 0 holds the start token, position i > 0 the code vector of 
 token i under a causal mask.
 
 Guidance: ``out = uncond + g * (cond - uncond)`` on logits (or predicted latents), the unconditional
-branch being SAC with every feature dropped. ``g = 1`` is the conditional model alone (no second
-pass; the release's setting), ``g = 0`` the unconditional one. VAR's ``(1 + t) cond - t uncond`` is
-the same with ``t = g - 1``.
+branch being SAC with every feature dropped (the start token stays). ``g`` is the same at every
+scale, as the release applies it (measured against its outputs: VAR's ramp ``t = g * k / (K - 1)``
+differs by up to 3.5 in the logits); ``g = 1`` is the conditional model alone (no second pass, the
+release's setting), ``g = 0`` the unconditional one.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from mmar.models.control import Control, SACConfig, ScaleAwareControl
 
 MASK_MODES = ("block", "token")
 MAX_LOG_TEMPERATURE = math.log(100.0)
+START_TOKEN = "sac.start"  # the release's sos_token
 
 
 @dataclass
@@ -264,10 +266,15 @@ class MotionAutoregressiveNetwork(nn.Module):
         return self._run(self._embed(content, control, 0), control.cond, self.mask, None)
 
     def no_weight_decay(self) -> set[str]:
-        """Parameters trained without weight decay (as the release): 1-D ones (biases, the start
-        token), position/level embeddings and attention temperatures."""
+        """Parameters trained without weight decay (as the release): biases and other 1-D ones,
+        position/level embeddings and attention temperatures. The start token is decayed: the
+        release's is a ``[1, 1, C]`` tensor, outside both its 1-D rule and its exempt names."""
         exempt = ("start_pos", "pos_embed", "level_embed.weight", "log_temperature")
-        return {n for n, p in self.named_parameters() if p.ndim < 2 or n.endswith(exempt)}
+        return {
+            n
+            for n, p in self.named_parameters()
+            if (p.ndim < 2 and n != START_TOKEN) or n.endswith(exempt)
+        }
 
     def teacher_inputs(self, quantizer: nn.Module, indices: list[Tensor]) -> Tensor:
         """``scale_inputs`` for ``forward`` from the ground-truth tokens (or latents) per scale."""
@@ -276,7 +283,10 @@ class MotionAutoregressiveNetwork(nn.Module):
         return quantizer.next_scale_inputs(indices)
 
     def _start(self, control: Control) -> Tensor:
-        return control.cond[:, None] + self.start_pos
+        # The start token alone, as released: the trackers reach scale 0 through its SAC features
+        # and the AdaLN condition, not through its content.
+        start = self.sac.start + self.start_pos
+        return start.expand(control.cond.shape[0], -1, -1)
 
     def _embed(self, content: Tensor, control: Control, start: int) -> Tensor:
         """Add position, level and SAC features to the content of positions ``start..start+n``."""
@@ -305,7 +315,6 @@ class MotionAutoregressiveNetwork(nn.Module):
         quantizer: nn.Module,
         mode: str = "argmax",
         tau: float = 1.0,
-        temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
         guidance: float = 1.0,
@@ -328,9 +337,7 @@ class MotionAutoregressiveNetwork(nn.Module):
         caches = [LayerCache() for _ in self.blocks] if use_cache else None
         content, prefix, outputs, token_codes = self._start(control), [], [], []
         f_hat = None
-        sampling = dict(
-            tau=tau, temperature=temperature, top_k=top_k, top_p=top_p, generator=generator
-        )
+        sampling = dict(tau=tau, top_k=top_k, top_p=top_p, generator=generator)
         for step, (start, end) in enumerate(self._steps()):
             if use_cache:
                 out = self._run(self._embed(content, control, start), control.cond, None, caches)

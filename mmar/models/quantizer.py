@@ -88,6 +88,11 @@ def resample(x: Tensor, size: int, mode: str) -> Tensor:
     return F.interpolate(x.transpose(1, 2), size=size, mode=mode, **options).transpose(1, 2)
 
 
+def at_least_fp32(x: Tensor) -> Tensor:
+    """Half precision raised to float32; float32 and float64 as they are."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
+
+
 def phi_index(k: int, num_scales: int, num_phi: int) -> int:
     """The conv of scale ``k``: its relative position ``k / (K - 1)`` rounded half up onto ``n``."""
     if num_scales == 1:
@@ -129,18 +134,17 @@ def mask_top_p(logits: Tensor, top_p: float) -> Tensor:
 
 def sample_indices(
     logits: Tensor,
-    temperature: float = 1.0,
+    tau: float = 1.0,
     top_k: int = 0,
     top_p: float = 1.0,
     generator: torch.Generator | None = None,
 ) -> Tensor:
-    """Draw one code per position from ``logits [..., V]`` (temperature, then top-k, then top-p)."""
-    if temperature <= 0 or top_k < 0 or not 0 < top_p <= 1:
+    """Draw one code per position from ``softmax(logits / tau)`` over the top-k (then top-p)."""
+    if tau <= 0 or top_k < 0 or not 0 < top_p <= 1:
         raise ValueError(
-            f"sample_indices: need temperature > 0, top_k >= 0, 0 < top_p <= 1, got "
-            f"{temperature}, {top_k}, {top_p}"
+            f"sample_indices: need tau > 0, top_k >= 0, 0 < top_p <= 1, got {tau}, {top_k}, {top_p}"
         )
-    logits = mask_top_p(mask_top_k(logits.float() / temperature, top_k), top_p)
+    logits = mask_top_p(mask_top_k(at_least_fp32(logits) / tau, top_k), top_p)
     probs = logits.softmax(dim=-1).reshape(-1, logits.shape[-1])
     return torch.multinomial(probs, 1, generator=generator).view(logits.shape[:-1])
 
@@ -160,20 +164,24 @@ class MultiScaleQuantizer(nn.Module):
         self.codebook: nn.Embedding | None = None
         if not config.continuous:
             size = config.codebook_size
+            # The embedding's default N(0, 1), as the release leaves it (VAR's own uniform init in
+            # +-1/V is never called there); matching is by cosine, so only directions matter.
             self.codebook = nn.Embedding(size, config.code_dim)
-            # Small codes (as VAR): f_hat starts near 0 and each code grows towards its residuals.
-            nn.init.uniform_(self.codebook.weight, -1.0 / size, 1.0 / size)
             self.register_buffer("usage_ema", torch.zeros(self.num_scales, size))
             self.register_buffer("unused_steps", torch.zeros(size, dtype=torch.long))
 
     # --- the residual loop -------------------------------------------------------------------
 
     def forward(self, f: Tensor) -> QuantizerOutput:
+        f = at_least_fp32(f)  # loop, loss and straight-through output in fp32 (see _residual_loop)
         targets, indices, f_hats = self._residual_loop(f)
         if self.codebook is None:
             return QuantizerOutput(f_hats[-1], f.new_zeros(()), indices, {})
         beta = self.config.beta
-        losses = [beta * F.mse_loss(fh.detach(), f) + F.mse_loss(fh, f.detach()) for fh in f_hats]
+        with torch.autocast(f.device.type, enabled=False):
+            losses = [
+                beta * F.mse_loss(fh.detach(), f) + F.mse_loss(fh, f.detach()) for fh in f_hats
+            ]
         # Value exactly f_hat, gradient exactly the identity (f - sg(f) is exactly zero).
         f_hat = f_hats[-1].detach() + (f - f.detach())
         stats = self._track(indices, targets)
@@ -184,26 +192,31 @@ class MultiScaleQuantizer(nn.Module):
         return self._residual_loop(f)[1]
 
     def _residual_loop(self, f: Tensor) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
-        """Per scale: the resampled residual, its index (or latent) and the cumulative f_hat."""
+        """Per scale: the resampled residual, its index (or latent) and the cumulative f_hat.
+
+        In float32 with autocast off, as the release runs it: a half-precision residual would
+        pick other codes than the float32 ones that the generator is trained to predict.
+        """
         self._check_latents(f, "quantizer")
         continuous = self.codebook is None
-        residual = f if continuous else f.detach()
-        f_hat = torch.zeros_like(residual)
-        targets, indices, f_hats = [], [], []
-        for k, size in enumerate(self.scales):
-            target = resample(residual, size, self.config.resample)
-            index = target if continuous else self._nearest(target)
-            h = self._lift(k, self.codes(index))
-            f_hat = f_hat + h
-            residual = residual - (h if continuous else h.detach())
-            targets.append(target)
-            indices.append(index)
-            f_hats.append(f_hat)
+        with torch.autocast(f.device.type, enabled=False):
+            residual = at_least_fp32(f if continuous else f.detach())
+            f_hat = torch.zeros_like(residual)
+            targets, indices, f_hats = [], [], []
+            for k, size in enumerate(self.scales):
+                target = resample(residual, size, self.config.resample)
+                index = target if continuous else self._nearest(target)
+                h = self._lift(k, self.codes(index))
+                f_hat = f_hat + h
+                residual = residual - (h if continuous else h.detach())
+                targets.append(target)
+                indices.append(index)
+                f_hats.append(f_hat)
         return targets, indices, f_hats
 
     @torch.no_grad()
     def _nearest(self, target: Tensor) -> Tensor:
-        x, codes = target.float(), self.codebook.weight.float()
+        x, codes = at_least_fp32(target), at_least_fp32(self.codebook.weight)
         if self.config.distance == "cosine":
             scores = F.normalize(x, dim=-1) @ F.normalize(codes, dim=-1).T
         else:  # -||x - e||^2 up to the per-row constant ||x||^2
@@ -305,7 +318,6 @@ class MultiScaleQuantizer(nn.Module):
         logits: Tensor,
         mode: str = "argmax",
         tau: float = 1.0,
-        temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
         generator: torch.Generator | None = None,
@@ -324,10 +336,10 @@ class MultiScaleQuantizer(nn.Module):
         if mode == "argmax":
             return self.codebook(logits.argmax(dim=-1))
         if mode == "sample":
-            return self.codebook(sample_indices(logits, temperature, top_k, top_p, generator))
+            return self.codebook(sample_indices(logits, tau, top_k, top_p, generator))
         if tau <= 0:
             raise ValueError(f"logits_to_codes: soft decoding needs tau > 0, got {tau}")
-        probs = (mask_top_k(logits.float(), top_k) / tau).softmax(dim=-1)
+        probs = (mask_top_k(at_least_fp32(logits), top_k) / tau).softmax(dim=-1)
         return probs.to(self.codebook.weight.dtype) @ self.codebook.weight
 
     def logits_to_fhat(
@@ -335,7 +347,6 @@ class MultiScaleQuantizer(nn.Module):
         logits: list[Tensor],
         mode: str = "argmax",
         tau: float = 1.0,
-        temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
         generator: torch.Generator | None = None,
@@ -344,9 +355,7 @@ class MultiScaleQuantizer(nn.Module):
         self._check_num_scales(logits, "logits_to_fhat")
         f_hat = None
         for k, scale_logits in enumerate(logits):
-            codes = self.logits_to_codes(
-                scale_logits, mode, tau, temperature, top_k, top_p, generator
-            )
+            codes = self.logits_to_codes(scale_logits, mode, tau, top_k, top_p, generator)
             f_hat = self.add_scale(k, f_hat, codes)
         return f_hat
 

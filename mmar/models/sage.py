@@ -27,7 +27,8 @@ from mmar.body import NUM_JOINTS
 from mmar.data.features import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.sage_diffusion import LatentDenoiser
-from mmar.models.tokenizer import ROT6D, TransformerStack
+from mmar.models.tokenizer import ROT6D
+from mmar.models.transformer import TransformerStack
 
 
 @dataclass

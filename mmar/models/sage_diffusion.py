@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from mmar.data.features import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.man import modulate
-from mmar.models.tokenizer import sinusoidal_positions
+from mmar.models.transformer import sinusoidal_positions
 
 COSINE_OFFSET = 0.008
 MAX_BETA = 0.999

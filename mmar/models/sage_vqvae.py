@@ -33,13 +33,8 @@ from torch import Tensor, nn
 from mmar.body import GROUPS, NUM_JOINTS
 from mmar.data.features import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
-from mmar.models.tokenizer import (
-    ROT6D,
-    MotionTokenizer,
-    TokenizerConfig,
-    TokenizerOutput,
-    TransformerStack,
-)
+from mmar.models.tokenizer import ROT6D, MotionTokenizer, TokenizerConfig, TokenizerOutput
+from mmar.models.transformer import TransformerStack
 
 PARTS: dict[str, tuple[int, ...]] = {
     "upper": (*GROUPS["root"], *GROUPS["upper"]),

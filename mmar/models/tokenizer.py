@@ -3,13 +3,15 @@
 Encoder: Linear(22 * 6 -> width) + sine positions -> ``enc_layers`` Transformer layers -> LayerNorm
 -> bias-free Linear(width -> width) -> Linear(width -> code_dim). The multi-scale quantiser
 (:mod:`mmar.models.quantizer`) turns that into per-scale indices and ``f_hat``. Decoder (the
-released version): Linear(J * 18 -> code_dim) on the trackers, concatenated with ``f_hat``, ->
-Linear(2 * code_dim -> width) + sine positions -> ``dec_layers`` layers -> LayerNorm -> bias-free
-Linear -> a 2-layer MLP to 22 * 6. ``decoder_trackers=False`` drops the tracker input.
+released version): Linear(J * 18 -> code_dim) on the trackers, concatenated after ``f_hat``, ->
+Linear(2 * code_dim -> width) -> embedding dropout + sine positions -> ``dec_layers`` layers ->
+LayerNorm -> bias-free Linear -> Linear, ReLU, Linear to 22 * 6 (the release's body regression
+head: ReLU, while its Transformer MLPs use exact GELU). ``decoder_trackers=False`` drops the
+tracker input.
 
-The layers are ``torch.nn.TransformerEncoderLayer`` in pre-norm form (``norm_first=True``, GELU,
-FFN ratio 4): the GPT-style block that a stack ending in its own LayerNorm implies. Its dropout
-covers the attention weights and both residual branches (and, beyond the release, the FFN hidden).
+The stacks are :class:`~mmar.models.transformer.TransformerStack` (GPT-style pre-norm blocks with
+the release's dropout layout and N(0, 0.02) init). :mod:`mmar.official` maps the release's
+checkpoint onto these modules; its outputs are reproduced to 1e-5 (tests/test_official.py).
 
 The defaults are the S1/S2 preset; S3 is ``codebook_size=2048, code_dim=256, enc_layers=6,
 dec_layers=6``. ``continuous=True`` is the ``continuous_ae`` ablation (see the quantiser).
@@ -17,7 +19,6 @@ dec_layers=6``. ``continuous=True`` is the ``continuous_ae`` ablation (see the q
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -26,8 +27,10 @@ from torch import Tensor, nn
 from mmar.data.features import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
+from mmar.models.transformer import TransformerStack
 
 ROT6D = 6
+INIT_STD = 0.02  # the release's init of the Transformer stacks (minGPT's)
 
 
 @dataclass
@@ -77,43 +80,6 @@ class TokenizerOutput:
     level_loss: Tensor | None = None  # the spatial hierarchy's per-level reconstructions (0-d)
 
 
-def sinusoidal_positions(length: int, dim: int) -> Tensor:
-    """The fixed sine/cosine position table ``[length, dim]`` of "Attention is all you need"."""
-    position = torch.arange(length, dtype=torch.float32)[:, None]
-    frequency = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(1e4) / dim))
-    table = torch.zeros(length, dim)
-    table[:, 0::2] = torch.sin(position * frequency)
-    table[:, 1::2] = torch.cos(position * frequency)[:, : dim // 2]
-    return table
-
-
-class TransformerStack(nn.Module):
-    """Linear in -> + sine positions -> pre-norm Transformer layers -> LayerNorm -> bias-free Linear."""
-
-    def __init__(self, in_dim: int, num_layers: int, config: TokenizerConfig):
-        super().__init__()
-        width = config.width
-        self.proj = nn.Linear(in_dim, width)
-        table = sinusoidal_positions(config.window, width)
-        self.register_buffer("positions", table, persistent=False)
-        layer = nn.TransformerEncoderLayer(
-            width,
-            config.heads,
-            config.ffn_ratio * width,
-            config.dropout,
-            activation="gelu",
-            batch_first=True,
-            norm_first=True,
-        )
-        self.layers = nn.TransformerEncoder(
-            layer, num_layers, norm=nn.LayerNorm(width), enable_nested_tensor=False
-        )
-        self.out = nn.Linear(width, width, bias=False)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.out(self.layers(self.proj(x) + self.positions))
-
-
 class MotionTokenizer(nn.Module):
     quantizer_class = MultiScaleQuantizer  # built from config.quantizer_config()
 
@@ -122,15 +88,17 @@ class MotionTokenizer(nn.Module):
         self.config = config
         pose_dim = config.num_joints * ROT6D
         code_dim, width = config.code_dim, config.width
-        self.encoder = TransformerStack(pose_dim, config.enc_layers, config)
+        self.encoder = TransformerStack(pose_dim, config.enc_layers, config, init_std=INIT_STD)
         self.to_code = nn.Linear(width, code_dim)
         self.quantizer = self.quantizer_class(config.quantizer_config())
         self.tracker_proj = None
         if config.decoder_trackers:
             self.tracker_proj = nn.Linear(config.tracker_joints * config.tracker_dim, code_dim)
         decoder_in = 2 * code_dim if config.decoder_trackers else code_dim
-        self.decoder = TransformerStack(decoder_in, config.dec_layers, config)
-        self.head = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, pose_dim))
+        self.decoder = TransformerStack(
+            decoder_in, config.dec_layers, config, embed_dropout=True, init_std=INIT_STD
+        )
+        self.head = nn.Sequential(nn.Linear(width, width), nn.ReLU(), nn.Linear(width, pose_dim))
 
     def forward(self, motion: Tensor, trackers: Tensor | None = None) -> TokenizerOutput:
         quantized = self.quantizer(self._latents(motion))
@@ -168,7 +136,7 @@ class MotionTokenizer(nn.Module):
     def logits_to_fhat(
         self, logits: list[Tensor], mode: str = "argmax", tau: float = 1.0, **sampling
     ) -> Tensor:
-        """See :meth:`MultiScaleQuantizer.logits_to_fhat` (``sampling``: temperature, top_k, ...)."""
+        """See :meth:`MultiScaleQuantizer.logits_to_fhat` (``sampling``: top_k, top_p, generator)."""
         return self.quantizer.logits_to_fhat(logits, mode, tau, **sampling)
 
     def _latents(self, motion: Tensor) -> Tensor:

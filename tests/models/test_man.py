@@ -141,10 +141,9 @@ def test_no_sac_removes_the_per_scale_path():
     changed[:, 18:] += 1.0  # only the last two frames
     delta_latent = block_inputs(latent, changed) - block_inputs(latent, x)
     delta_none = block_inputs(none, changed) - block_inputs(none, x)
-    # Without SAC the trackers reach the tokens only through the start token (the condition):
-    # finer-scale inputs do not move and the first scale moves by the same vector everywhere.
-    assert (delta_none[:, 5:] == 0).all()
-    torch.testing.assert_close(delta_none[:, :5], delta_none[:, :1].expand(-1, 5, -1))
+    # Without SAC the trackers reach the network only through the AdaLN condition: no token
+    # input moves, not even the first scale's (the release's start token carries no trackers).
+    assert (delta_none == 0).all()
     # With SAC each position moves with the trackers near its own time: the late positions of
     # every scale move, the early positions of the finer scales do not.
     moved = delta_latent.abs().amax(dim=(0, 2)) > 1e-6
@@ -190,14 +189,15 @@ def test_init_follows_the_release():
     assert [b.drop_rate for b in man.blocks] == pytest.approx([0, 1 / 180, 2 / 180, 3 / 180])
 
 
-def test_no_weight_decay_spares_embeddings_biases_and_temperatures():
+def test_no_weight_decay_spares_embeddings_biases_and_temperatures_but_not_the_start_token():
     man = make_man()
     exempt = man.no_weight_decay()
-    assert {"start_pos", "pos_embed", "level_embed.weight", "sac.start"} <= exempt
+    assert {"start_pos", "pos_embed", "level_embed.weight"} <= exempt
     assert {"blocks.0.attn.log_temperature", "blocks.1.attn.q_bias", "head.bias"} <= exempt
     decayed = {n for n, _ in man.named_parameters()} - exempt
     assert {"blocks.0.attn.qkv.weight", "head.weight", "sac.encoder.embed.weight"} <= decayed
-    assert all(p.ndim >= 2 for n, p in man.named_parameters() if n in decayed)
+    assert "sac.start" in decayed  # the release decays its [1, 1, C] sos_token
+    assert all(p.ndim >= 2 for n, p in man.named_parameters() if n in decayed - {"sac.start"})
 
 
 def test_parameter_counts_of_the_presets():

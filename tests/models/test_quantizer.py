@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -233,7 +235,16 @@ def test_sampling_is_reproducible_with_a_seeded_generator():
     argmax = quantizer.logits_to_fhat(logits, mode="argmax")
     assert torch.equal(draw(3, top_k=1), argmax)
     assert torch.equal(draw(3, top_p=1e-6), argmax)
-    assert torch.equal(draw(3, temperature=1e-4), argmax)
+    assert torch.equal(draw(3, tau=1e-4), argmax)
+
+
+def test_sampling_draws_from_softmax_of_logits_over_tau():
+    """As released: ``tau`` is the sampling temperature too (p ~ exp(logit / tau))."""
+    logits = torch.tensor([0.0, math.log(3.0)]).expand(20000, 2)
+    generator = torch.Generator().manual_seed(0)
+    for tau, p_second in ((1.0, 0.75), (2.0, 3**0.5 / (1 + 3**0.5)), (0.5, 0.9)):
+        share = sample_indices(logits, tau=tau, generator=generator).float().mean()
+        assert abs(share - p_second) < 0.02  # 6 standard deviations of a 20000-draw share
 
 
 def test_top_p_keeps_the_smallest_nucleus():
@@ -253,8 +264,8 @@ def test_decoding_rejects_bad_arguments():
         quantizer.logits_to_codes(torch.zeros(1, 5, CODES), mode="greedy")
     with pytest.raises(ValueError, match=r"expected logits \[..., 16\]"):
         quantizer.logits_to_codes(torch.zeros(1, 5, CODES + 1))
-    with pytest.raises(ValueError, match="temperature > 0"):
-        sample_indices(torch.zeros(1, CODES), temperature=0.0)
+    with pytest.raises(ValueError, match="tau > 0"):
+        sample_indices(torch.zeros(1, CODES), tau=0.0)
 
 
 def test_continuous_variant_keeps_the_pyramid_without_a_codebook():
@@ -303,8 +314,7 @@ def test_dead_code_restart_replaces_only_dead_codes_with_batch_vectors():
     assert out.stats["restarted"] == dead.sum() > 0
     assert (after[dead] != before[dead]).any(-1).all()
     # Each restarted code is one of the vectors matched this step (the residual at scale 20 = f).
-    distance = torch.cdist(after[dead], f.detach()[0])
-    assert (distance.min(-1).values == 0).all()
+    assert (after[dead][:, None] == f.detach()[0][None]).all(-1).any(-1).all()
     (out.f_hat.sum() + out.vq_loss).backward()  # the graph survives the in-place restart
 
 

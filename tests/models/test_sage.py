@@ -263,12 +263,15 @@ def test_shared_noise_makes_the_predictor_a_deterministic_map_of_the_trackers():
     shared.noise = "shared"
     with torch.no_grad():
         apart = fresh(same)
-        assert not torch.allclose(apart[0], apart[1])  # each window its own noise
+        sampling = (apart[0] - apart[1]).abs().max()  # each window its own noise
+        assert sampling > 0.1
         together = shared(same)
-        # equal up to float reassociation across batch rows (measured 3e-6 apart)
-        torch.testing.assert_close(together[0], together[2], atol=1e-5, rtol=0)
+        # Equal up to float reassociation across batch sizes, which the 5 DDIM steps amplify
+        # (3e-5 measured): a thousandth of what separates two samples bounds it.
+        bound = dict(atol=1e-3 * float(sampling), rtol=0)
+        torch.testing.assert_close(together[0], together[2], **bound)
         torch.testing.assert_close(shared(same), together, atol=0, rtol=0)  # every call alike
-        torch.testing.assert_close(shared(trackers[:1])[0], together[0], atol=1e-5, rtol=0)
+        torch.testing.assert_close(shared(trackers[:1])[0], together[0], **bound)
     with pytest.raises(ValueError, match="noise must be one of"):
         SagePredictor(shared.upper, shared.lower, shared.decoder, noise="per-sequence")
 

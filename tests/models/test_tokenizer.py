@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from mmar.models import MotionTokenizer, TokenizerConfig
-from mmar.models.tokenizer import sinusoidal_positions
+from mmar.models.transformer import sinusoidal_positions
 from tests.conftest import TINY_TOKENIZER
 
 SCHEDULES = [(5, 10, 20), (10, 20), (2, 5, 10, 20), (20,)]
@@ -137,3 +137,58 @@ def test_s1_preset_matches_the_published_parameter_count():
     # DESIGN.md §7: the tokenizer has 26.4 M parameters (width 512, 4 + 4 layers, 1024 x 64, J = 3).
     count = sum(p.numel() for p in MotionTokenizer(TokenizerConfig()).parameters())
     assert abs(count - 26.4e6) / 26.4e6 < 0.005
+
+
+def test_the_stacks_and_codebook_start_as_released():
+    """N(0, 0.02) Linear weights and zero biases inside both stacks, LayerNorms at 1 and 0, the
+    input Linear at PyTorch's default and the codebook at the embedding's N(0, 1)."""
+    tokenizer = make(width=128, heads=4, code_dim=32, codebook_size=512)
+    for stack in (tokenizer.encoder, tokenizer.decoder):
+        block = stack.blocks[0]
+        for linear in (block.attn.qkv, block.attn.proj, block.mlp[0], block.mlp[2]):
+            assert linear.weight.std().item() == pytest.approx(0.02, rel=0.05)
+            assert (linear.bias == 0).all()
+        assert stack.out.weight.std().item() == pytest.approx(0.02, rel=0.05)
+        assert (block.norm1.weight == 1).all() and (stack.norm.bias == 0).all()
+        fan_in = stack.proj.in_features  # kaiming-uniform default: std 1 / sqrt(3 fan_in)
+        assert stack.proj.weight.std().item() == pytest.approx((3 * fan_in) ** -0.5, rel=0.1)
+    codebook = tokenizer.quantizer.codebook.weight
+    assert codebook.std().item() == pytest.approx(1.0, rel=0.05)
+    assert abs(codebook.mean().item()) < 0.05
+
+
+def test_dropout_is_on_attention_residuals_and_the_decoder_embedding_only():
+    tokenizer = make(dropout=0.5).train()
+    encoder, decoder = tokenizer.encoder, tokenizer.decoder
+    assert isinstance(decoder.embed_drop, torch.nn.Dropout) and decoder.embed_drop.p == 0.5
+    assert isinstance(encoder.embed_drop, torch.nn.Identity)
+    block = decoder.blocks[0]
+    assert block.attn.dropout == 0.5 and block.drop.p == 0.5
+    # the FFN hidden layer is not dropped: the second Linear sees the activation as it is
+    seen = {}
+    block.mlp[1].register_forward_hook(lambda m, a, out: seen.update(activation=out))
+    block.mlp[2].register_forward_pre_hook(lambda m, args: seen.update(hidden=args[0]))
+    motion, trackers = window()
+    tokenizer(motion, trackers)
+    assert torch.equal(seen["activation"], seen["hidden"])
+    first, second = tokenizer(motion, trackers).recon, tokenizer(motion, trackers).recon
+    assert not torch.equal(first, second)  # dropout acts in training mode
+    tokenizer.eval()
+    assert torch.equal(tokenizer(motion, trackers).recon, tokenizer(motion, trackers).recon)
+
+
+def test_quantisation_stays_in_float32_under_autocast():
+    """As released: the residual loop runs with autocast off, so bf16 training picks the codes
+    a float32 pass picks."""
+    tokenizer = make().eval()
+    motion, _ = window()
+    with torch.no_grad():
+        latents = tokenizer._latents(motion)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            mixed = tokenizer.quantizer(latents.bfloat16())
+    assert mixed.f_hat.dtype == torch.float32 and mixed.vq_loss.dtype == torch.float32
+    # the bf16 input is itself rounded: the codes are those of the rounded latents in float32
+    with torch.no_grad():
+        rounded = tokenizer.quantizer(latents.bfloat16().float())
+    assert all(torch.equal(a, b) for a, b in zip(rounded.indices, mixed.indices, strict=True))
+    torch.testing.assert_close(rounded.f_hat, mixed.f_hat, rtol=0, atol=0)
