@@ -23,6 +23,12 @@ log = logging.getLogger(__name__)
 torch.serialization.add_safe_globals([Counter])
 
 
+def stage_precision(trainer: Mapping[str, Any], fit: Mapping[str, Any]) -> str:
+    """The stage's own ``fit.precision`` where it sets one (the release trains its VQ-VAE in
+    float32 under any trainer), else the trainer's."""
+    return str(fit.get("precision") or trainer.get("precision", "32-true"))
+
+
 def make_trainer(
     entry: StageEntry,
     trainer: Mapping[str, Any],
@@ -43,7 +49,7 @@ def make_trainer(
         accelerator=trainer.get("accelerator", "cpu"),
         devices=trainer.get("devices", 1),
         strategy=trainer.get("strategy", "auto"),
-        precision=trainer.get("precision", "32-true"),
+        precision=stage_precision(trainer, fit),
         max_epochs=int(fit["epochs"]),
         gradient_clip_val=fit.get("grad_clip"),
         check_val_every_n_epoch=int(fit.get("val_every") or 1),

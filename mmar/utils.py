@@ -50,6 +50,15 @@ def stable_hash(obj: Any, length: int = 16) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:length]
 
 
+def file_digest(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, read in 1 MiB chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
 def plain(cfg: Any) -> Any:
     """A resolved plain-Python copy of an OmegaConf config (anything else is returned as is)."""
     from omegaconf import DictConfig, ListConfig, OmegaConf

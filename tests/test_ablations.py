@@ -116,3 +116,22 @@ def test_geodesic_loss_changes_the_refiner_rotation_term(tmp_path):
             "rotation"
         ]
     assert not torch.isclose(terms["none"], terms["geodesic_loss"])
+
+
+def test_recipe_paper_selects_the_papers_stated_settings():
+    release = compose("train", ["experiment=paper_s1"])
+    paper = compose("train", ["experiment=paper_s1", "recipe=paper"])
+    assert (release.meta.recipe, paper.meta.recipe) == ("release", "paper")
+    assert (release.generator.optim.lr, paper.generator.optim.lr) == (2.0e-4, 1.0e-4)
+    assert (release.generator.optim.weight_decay, paper.generator.optim.weight_decay) == (
+        0.05,
+        1e-4,
+    )
+    assert (release.refiner.optim.lr, paper.refiner.optim.lr) == (8.0e-5, 1.0e-4)
+    assert paper.tokenizer.loss.velocity == 0 and paper.tokenizer.loss.root_weight == 1.0
+    stated = {k for k, v in paper.refiner.loss.items() if not isinstance(v, str) and v}
+    assert stated == {"rotation", "velocity", "velocity3"}
+    # after the experiment (S2's MRN weights give way), before the ablation (it keeps its change)
+    assert compose("train", ["experiment=paper_s2", "recipe=paper"]).refiner.loss.velocity == 1.0
+    geodesic = compose("train", ["recipe=paper", "ablation=geodesic_loss"])
+    assert geodesic.refiner.loss.rotation_distance == "geodesic"

@@ -184,3 +184,15 @@ def test_gorp_sim_from_the_cmu_clips_end_to_end(tmp_path, cmu_dir):
     record = run(cfg)
     assert record["status"] == "ok" and record["data"]["protocol"] == "gorp_sim"
     assert all(math.isfinite(record["metrics"][m]) for m in ("mpjpe", "mpjve"))
+
+
+def test_the_tokenizer_trains_in_float32_under_a_mixed_precision_trainer():
+    """As released: trainer=gpu (16-mixed) runs MAN and MRN in fp16, the VQ-VAE in fp32, and a
+    stage's cache key holds the precision it actually trains in."""
+    from mmar.pipeline import stage_config
+
+    cpu, gpu = (compose("train", [f"trainer={t}"]) for t in ("cpu", "gpu"))
+    assert stage_config("tokenizer", gpu)[2]["precision"] == "32-true"
+    assert stage_config("tokenizer", gpu)[2] == stage_config("tokenizer", cpu)[2]
+    assert stage_config("generator", gpu)[2]["precision"] == "16-mixed"
+    assert stage_config("refiner", gpu)[2]["precision"] == "16-mixed"

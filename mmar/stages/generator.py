@@ -175,8 +175,9 @@ class GeneratorStage(L.LightningModule):
     def forward_windows(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """The weighted loss of a batch of windows and its per-scale terms."""
         scales = self.man.config.scales
-        with torch.no_grad():  # eval mode (see train()); the release encoded with dropout on
-            indices = self.tokenizer.encode(batch["targets"])
+        # The targets in float32 outside any autocast (as released), in eval mode (see train()).
+        with torch.no_grad(), torch.autocast(self.device.type, enabled=False):
+            indices = self.tokenizer.encode(batch["targets"].float())
             inputs = self.man.teacher_inputs(self.tokenizer.quantizer, indices)
         outputs = self.man(batch["trackers"], inputs).float()
         target = torch.cat(indices, dim=1)

@@ -15,8 +15,8 @@ geodesic``: the SO(3) angle, the ``geodesic_loss`` ablation) + ``velocity`` / ``
 6D velocity at stride 1 / 3 (frame pairs (3k+3, 3k)) + ``local_joints`` x the mean distance of
 root-relative FK joints + ``hands`` x joints 15, 20, 21 of both bodies placed on the head tracker
 + ``jitter`` x the third differences of the prediction's root-relative joints. Defaults: the
-release's S1 weights; ``LOSS_PRESETS`` also holds S2/S3 and ``paper`` (only the terms the paper
-states, weight 1 each, with its L1 velocity distance). A term whose weight is 0 is not computed;
+release's S1 weights (``conf/experiment/paper_s2`` has S2/S3's; ``recipe=paper`` only the terms the
+paper states, weight 1 each, with its L1 velocity distance). A term whose weight is 0 is not computed;
 the terms run in float32 even under mixed precision (third differences of positions are far below
 fp16's resolution).
 
@@ -60,20 +60,13 @@ LOSS_DEFAULTS = {
     "rec": 0.14, "rotation": 0.14, "velocity": 48.0, "velocity3": 16.0, "local_joints": 0.14,
     "hands": 0.1, "jitter": 0.24, "rotation_distance": "wrap", "velocity_distance": "smooth_l1",
 }  # fmt: skip
-LOSS_PRESETS = {
-    "s1": LOSS_DEFAULTS,
-    "s2": {**LOSS_DEFAULTS, "rec": 0.1, "rotation": 0.1, "velocity": 60.0, "velocity3": 20.0,
-           "local_joints": 0.1, "jitter": 0.3},
-    "paper": {"rec": 0.0, "rotation": 1.0, "velocity": 1.0, "velocity3": 1.0, "local_joints": 0.0,
-              "hands": 0.0, "jitter": 0.0, "rotation_distance": "wrap", "velocity_distance": "l1"},
-}  # fmt: skip
-LOSS_PRESETS["s3"] = LOSS_PRESETS["s2"]
 OPTIM_DEFAULTS = {
     "lr": 8.0e-5, "weight_decay": 1.0e-4, "betas": [0.9, 0.999], "milestones": [15], "gamma": 0.2,
 }  # fmt: skip
 ROTATION_DISTANCES = {"wrap": losses.wrapped_rotation, "geodesic": losses.geodesic_rotation}
 VELOCITY_DISTANCES = {"smooth_l1": losses.velocity, "l1": losses.velocity_l1}
 UNREFINED_METRICS = ("mpjpe", "mpjve", "jitter")
+FRAMES_NEEDED = {"velocity": 2, "velocity3": 4, "jitter": MIN_FRAMES}  # refined frames per term
 
 
 def _check_loss(config: dict) -> None:
@@ -144,8 +137,13 @@ class BaseRefinerStage(L.LightningModule):
     # --- losses ------------------------------------------------------------------------------
 
     def loss_terms(self, refined: Tensor, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The unweighted terms with a non-zero weight, of ``refined [B, T, 22, 6]``."""
-        w = self.loss_config
+        """The unweighted terms with a non-zero weight, of ``refined [B, T, 22, 6]``.
+
+        A clip too short for a term (a sequence of 20 to 22 frames refines 1 to 3 frames; the
+        stride-1/3 velocities need 2/4, the jitter 4) leaves that term out.
+        """
+        short = {term for term, needed in FRAMES_NEEDED.items() if refined.shape[1] < needed}
+        w = {key: 0 if key in short else value for key, value in self.loss_config.items()}
         targets = batch["targets"].float()
         with torch.autocast(refined.device.type, enabled=False):
             refined = refined.float()
@@ -199,10 +197,7 @@ class BaseRefinerStage(L.LightningModule):
     # --- validation: whole sequences, their cached online prediction --------------------------
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        if batch["pred6d"].shape[1] >= MIN_FRAMES:
-            refined, _ = self._loss("val", batch)
-        else:
-            refined = self.model(batch["pred6d"])
+        refined, _ = self._loss("val", batch)
         self.evaluator.update(self.val_metrics, batch, pred6d=refined)
         self.evaluator.update(self.unrefined_metrics, batch, pred6d=batch["pred6d"])
 

@@ -17,7 +17,6 @@ are whole sequences with their cached online prediction (front-padded windows) a
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import time
 from abc import ABC, abstractmethod
@@ -36,7 +35,7 @@ from mmar.eval.protocol import online_predict
 from mmar.paths import cache_dir as default_cache_dir
 from mmar.predictor import Decoding, MotionMARPredictor
 from mmar.stages.generator import load_predictor
-from mmar.utils import stable_hash, write_json
+from mmar.utils import file_digest, stable_hash, write_json
 
 log = logging.getLogger(__name__)
 
@@ -45,14 +44,6 @@ COMPLETE = "complete.json"
 GENERATE_BATCH_WINDOWS = 1024
 TRAIN_FIELDS = ("targets", "trackers", "positions")  # what the losses read
 MIN_FRAMES = 4  # refined frames a clip needs for every loss term (jitter: a third difference)
-
-
-def file_digest(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 class PredictedInputs(ABC):
@@ -178,10 +169,11 @@ class ClipDataset(Dataset):
     """One random clip of cached predictions per training sequence and epoch, with its ground truth.
 
     ``generated`` holds the online prediction of ``sequences`` (entry ``k`` is ``sequences[k]``).
-    With ``equal_length`` (batches of more than one clip) every clip has exactly
-    ``clip_frames - window + 1`` frames and shorter sequences are left out; otherwise a sequence
-    shorter than ``clip_frames`` is one whole clip, and those with fewer than ``MIN_FRAMES``
-    refined frames are left out.
+    As released, every sequence of at least ``window`` frames trains (one refined frame at 20; the
+    loss terms that need more frames sit that clip out), a sequence of at most ``clip_frames``
+    frames is one whole clip, and a longer one starts its clip at a uniform ``r`` in
+    ``0 .. length - clip_frames - 1``. With ``equal_length`` (batches of more than one clip) every
+    clip has exactly ``clip_frames - window + 1`` frames and shorter sequences are left out.
     """
 
     def __init__(
@@ -199,7 +191,7 @@ class ClipDataset(Dataset):
             )
         self.split, self.generated, self.window = split, generated, window
         self.sequences, self.clip_frames = np.asarray(sequences), clip_frames
-        needed = clip_frames if equal_length else window + MIN_FRAMES - 1
+        needed = clip_frames if equal_length else window
         self.lengths = split.lengths[self.sequences]
         self.kept = np.flatnonzero(self.lengths >= needed)  # entries of `sequences`
         if len(self.kept) == 0:
@@ -213,8 +205,9 @@ class ClipDataset(Dataset):
         length = int(self.lengths[k])
         frames = min(length, self.clip_frames) - self.window + 1
         # frames window-1 .. length-1 are the unpadded windows' predictions; torch's generator
-        # is seeded per worker and epoch by Lightning's seed_everything(workers=True).
-        starts = length - frames - self.window + 2
+        # is seeded per worker and epoch by Lightning's seed_everything(workers=True). The
+        # release's start never takes its last possible value, length - clip_frames.
+        starts = max(length - self.clip_frames, 1)
         first = self.window - 1 + int(torch.randint(starts, ()))
         clip = slice(first, first + frames)
         sequence = self.split.sequence(int(self.sequences[k]))

@@ -6,18 +6,22 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from mmar import losses
 from mmar.body.rotations import sixd_to_rotmat
+from mmar.config import compose
+from mmar.data.prepare import prepare
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
 from mmar.eval.protocol import online_predict, store_skeleton
 from mmar.predictor import Decoding, MotionMARPredictor
 from mmar.stages.generator import GeneratorStage, load_predictor
-from mmar.stages.refiner import LOSS_PRESETS, RefinerStage, load_refiner
+from mmar.stages.refiner import RefinerStage, load_refiner
 from mmar.stages.refiner_data import COMPLETE, ClipDataset, GeneratedInputs
 from mmar.stages.tokenizer import TokenizerStage
 from tests.conftest import TINY_TOKENIZER
+from tests.data.helpers import write_motion
 from tests.stages.conftest import quiet_trainer
 
 TINY_MAN = dict(depth=2, width=32, heads=4)
@@ -32,7 +36,6 @@ def upstream(tmp_path_factory, data) -> tuple[str, str]:
     """Untrained tiny tokenizer and MAN model files, written through their stages' export."""
     folder = tmp_path_factory.mktemp("upstream")
     tokenizer = TokenizerStage(TINY_TOKENIZER, {}, {}, data)
-    torch.nn.init.normal_(tokenizer.model.quantizer.codebook.weight)  # distinct codes
     torch.save(tokenizer.export(), folder / "tokenizer.pt")
     man = GeneratorStage(TINY_MAN, {}, {}, data, DECODING, str(folder / "tokenizer.pt"))
     torch.save(man.export(), folder / "generator.pt")
@@ -104,7 +107,8 @@ def test_clips_are_the_last_frames_of_unpadded_windows(tmp_path, store, data, up
         assert clip["pred6d"].shape == (CLIP - WINDOW + 1, 22, 6)
         (first,) = (targets == clip["targets"][0]).all(dim=(1, 2)).nonzero()[0].tolist()
         firsts.add(first)
-    assert min(firsts) == WINDOW - 1 and max(firsts) == length - (CLIP - WINDOW + 1)
+    # every start the release draws (0 .. length - CLIP - 1), never its last one, length - CLIP
+    assert firsts == set(range(WINDOW - 1, length - (CLIP - WINDOW + 1)))
 
     trackers = sequence(train, i, "trackers")
     frames = range(first, first + CLIP - WINDOW + 1)
@@ -112,6 +116,41 @@ def test_clips_are_the_last_frames_of_unpadded_windows(tmp_path, store, data, up
     torch.testing.assert_close(clip["pred6d"], predictor(windows)[:, -1], atol=1e-5, rtol=1e-5)
     for key in ("targets", "trackers", "positions"):
         torch.testing.assert_close(clip[key], sequence(train, i, key)[first : frames.stop])
+
+
+def test_sequences_of_20_frames_train_and_a_short_clip_leaves_out_the_terms_it_cannot_give(
+    tmp_path, data, upstream
+):
+    """As released, every sequence of at least one window trains (20 frames: one refined frame)."""
+    root = tmp_path / "raw"
+    (root / "splits").mkdir(parents=True)
+    raw_frames = {"train": (42, 44, 48), "test": (60,)}  # 120 fps: 20, 21 and 23 stored frames
+    for split, frames in raw_frames.items():
+        names = [f"A/{split}{i}/take_poses.npz" for i in range(len(frames))]
+        for i, (name, n) in enumerate(zip(names, frames, strict=True)):
+            write_motion(root / name, frames=n, seed=i)
+        (root / "splits" / f"{split}.txt").write_text("\n".join(names) + "\n")
+    source = {
+        "name": "short",
+        "source": "folder",
+        "root": str(root),
+        "tracked_joints": [15, 20, 21],
+    }
+    short = prepare(source, tmp_path / "cache", workers=1, progress=False)
+    stage = make_stage(data, upstream, tmp_path)
+    dataset = stage.datamodule(short, val_on_test=True).train_dataset()
+    clips = sorted((dataset.clip(k) for k in range(len(dataset))), key=lambda c: len(c["pred6d"]))
+    assert [len(c["pred6d"]) for c in clips] == [1, 2, 4]
+    expected = (
+        {"rec", "rotation", "local_joints", "hands"},
+        {"rec", "rotation", "local_joints", "hands", "velocity"},
+        {"rec", "rotation", "local_joints", "hands", "velocity", "velocity3", "jitter"},
+    )
+    for clip, names in zip(clips, expected, strict=True):
+        batch = {key: value[None] for key, value in clip.items()}
+        terms = stage.loss_terms(stage(batch["pred6d"]), batch)
+        assert set(terms) == names
+        assert all(torch.isfinite(term) for term in terms.values())
 
 
 def test_short_sequences_are_whole_clips_and_batches_take_equal_clips(
@@ -181,7 +220,8 @@ def test_loss_terms_zero_at_the_target_skip_zero_weights_and_follow_options(
     assert all(value < 1e-5 for value in terms.values()), terms
 
     pred = batch["pred6d"]
-    paper = make_stage(data, upstream, tmp_path, loss=LOSS_PRESETS["paper"])
+    paper_loss = OmegaConf.to_container(compose("train", ["recipe=paper"]).refiner.loss)
+    paper = make_stage(data, upstream, tmp_path, loss=paper_loss)
     terms = paper.loss_terms(pred, batch)
     assert set(terms) == {"rotation", "velocity", "velocity3"}
     torch.testing.assert_close(terms["velocity3"], losses.velocity_l1(pred, targets, 3))

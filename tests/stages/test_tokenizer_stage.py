@@ -91,8 +91,14 @@ def test_zero_weights_skip_their_terms(monkeypatch):
 
 
 def test_the_paper_weights_are_reachable_by_config():
-    paper = {"rec": 1.0, "root_weight": 1.0, "velocity": 0.0, "local_joints": 5.0, "hands": 5.0}
-    stage = stage_for(loss={**paper, "vq": 0.25}).eval()
+    from omegaconf import OmegaConf
+
+    from mmar.config import compose
+
+    paper = OmegaConf.to_container(compose("train", ["recipe=paper"]).tokenizer.loss)
+    assert paper == {"rec": 1.0, "root_weight": 1.0, "velocity": 0.0, "local_joints": 5.0,
+                     "hands": 5.0, "vq": 0.25}  # fmt: skip
+    stage = stage_for(loss=paper).eval()
     batch = random_batch()
     terms, _ = stage.loss_terms(batch)
     assert set(terms) == {"rec", "local_joints", "hands", "vq"}
