@@ -16,6 +16,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("mmar.eval.evaluate", "Score a predictor on a test split; write a record"),
     "tables": ("mmar.tables", "Rebuild the paper's tables from results/runs/ (markdown + LaTeX)"),
     "bench": ("mmar.bench", "Run a benchmark and write JSON into results/bench/"),
+    "import-official": (
+        "mmar.official",
+        "Import the release's published S1/S2/S3 weights as stages",
+    ),
 }
 
 

@@ -27,10 +27,11 @@ from mmar.data.store import MotionStore
 from mmar.paths import RESULTS_DIR
 from mmar.paths import cache_dir as default_cache_dir
 from mmar.stage_cache import StageEntry, locked, stage_entry
-from mmar.training import fit_stage, make_trainer
+from mmar.training import fit_stage, make_trainer, stage_precision
 from mmar.utils import plain, stable_hash
 
 log = logging.getLogger(__name__)
+WEIGHTS = ("trained", "official")  # conf/weights
 
 # What Lightning says about every fit that is expected here: the frozen upstream models are in eval
 # mode on purpose, the store is memory-mapped (loader workers are optional), tiny runs log rarely.
@@ -171,15 +172,29 @@ def trainable_parameters(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
+def stage_config(name: str, cfg: DictConfig) -> tuple[dict, dict, dict]:
+    """A stage's resolved section (without ``fit``), its ``fit`` and what its cache key hashes."""
+    section = OmegaConf.to_container(cfg[name], resolve=True)
+    fit = section.pop("fit")
+    precision = stage_precision(cfg.trainer, fit)
+    return section, fit, {"stage": section, "fit": fit, "seed": cfg.seed, "precision": precision}
+
+
+def find_entry(
+    name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, upstream: Mapping
+) -> StageEntry:
+    """The cache entry of stage ``name`` trained from the ``upstream`` entries (done or not)."""
+    hashed = stage_config(name, cfg)[2]
+    keys = {u: upstream[u].key for u in spec.upstream}
+    return stage_entry(_cache(cfg), name, hashed, data_fingerprint(store, cfg.data), keys)
+
+
 def run_stage(
     name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs: dict, loggers
 ) -> StageRun:
     """Train one stage unless its cache entry is already done; return the entry and what it cost."""
-    section = OmegaConf.to_container(cfg[name], resolve=True)
-    fit = section.pop("fit")
-    hashed = {"stage": section, "fit": fit, "seed": cfg.seed, "precision": cfg.trainer.precision}
-    upstream = {u: runs[u].entry.key for u in spec.upstream}
-    entry = stage_entry(_cache(cfg), name, hashed, data_fingerprint(store, cfg.data), upstream)
+    section, fit, _ = stage_config(name, cfg)
+    entry = find_entry(name, spec, cfg, store, {u: runs[u].entry for u in spec.upstream})
     with locked(entry):
         if entry.done:
             log.info("stage %s: reusing %s", name, entry.path)
@@ -205,6 +220,49 @@ def run_stage(
             module.export(), {"parameters": parameters, "seconds": seconds, "epochs": fit["epochs"]}
         )
     return StageRun(entry, cached=False, seconds=seconds, parameters=parameters)
+
+
+def trained_stages(cfg: DictConfig, store: MotionStore) -> dict[str, StageRun]:
+    """The config's stages without training any: imported (``weights=official``) or cached."""
+    if cfg.weights.source == "official":
+        from mmar.official import official_entries
+
+        entries = official_entries(cfg, _cache(cfg))
+    else:
+        family, entries = FAMILIES[cfg.family], {}
+        for name in cfg.stages:
+            entries[name] = find_entry(name, family.stages[name], cfg, store, entries)
+            if not entries[name].done:
+                raise ValueError(
+                    f"stage {name} of this config is not trained ({entries[name].path}); "
+                    "train it with python train.py and the same overrides"
+                )
+    return {
+        n: StageRun(e, cached=True, seconds=0.0, parameters=e.info.get("parameters", 0))
+        for n, e in entries.items()
+    }
+
+
+def trained_predictor(cfg: DictConfig, store: MotionStore):
+    """The family's predictor and refiner from the config's trained (or imported) stages."""
+    check_config(cfg)
+    runs = trained_stages(cfg, store)
+    return FAMILIES[cfg.family].predictor({n: r.entry for n, r in runs.items()}, cfg)
+
+
+def check_config(cfg: DictConfig) -> None:
+    if cfg.family not in FAMILIES:
+        raise ValueError(f"family={cfg.family!r} unknown; known: {', '.join(FAMILIES)}")
+    family = FAMILIES[cfg.family]
+    unknown = [s for s in cfg.stages if s not in family.stages]
+    if unknown:
+        raise ValueError(
+            f"stages {unknown} are not stages of this model (has {list(family.stages)})"
+        )
+    if cfg.weights.source not in WEIGHTS:
+        raise ValueError(f"weights.source must be one of {WEIGHTS}, got {cfg.weights.source!r}")
+    if cfg.weights.source == "official" and cfg.family != "motionmar":
+        raise ValueError(f"weights=official: the release is MotionMAR's, not {cfg.family}'s")
 
 
 def _cache(cfg: DictConfig) -> Path:
@@ -297,21 +355,18 @@ def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.seed"):
         logging.getLogger(name).setLevel(logging.WARNING)  # per-fit chatter; errors still show
     loggers = loggers or Loggers(cfg, output_dir(cfg))
-    if cfg.family not in FAMILIES:
-        raise ValueError(f"family={cfg.family!r} unknown; known: {', '.join(FAMILIES)}")
+    check_config(cfg)
     family = FAMILIES[cfg.family]
-    unknown = [s for s in cfg.stages if s not in family.stages]
-    if unknown:
-        raise ValueError(
-            f"stages {unknown} are not stages of this model (has {list(family.stages)})"
-        )
 
     timings = {}
     store = prepare(cfg.data, _cache(cfg), cfg.prepare.workers, progress=cfg.get("progress", True))
     timings["prepare"] = time.perf_counter() - started
     runs: dict[str, StageRun] = {}
+    if cfg.weights.source == "official":  # imported: nothing to train
+        runs = trained_stages(cfg, store)
     for name in cfg.stages:
-        runs[name] = run_stage(name, family.stages[name], cfg, store, runs, loggers)
+        if name not in runs:
+            runs[name] = run_stage(name, family.stages[name], cfg, store, runs, loggers)
         timings[name] = runs[name].seconds
 
     predictor, refiner = family.predictor({n: r.entry for n, r in runs.items()}, cfg)

@@ -68,7 +68,10 @@ MODELS = {
     ("sage_tmt", "none"): "SAGE (TMT)",
     ("motionmar_appendix", "none"): "MotionMAR (appendix MAN)",
     ("motionmar_appendix", "appendix_man"): "MotionMAR (appendix MAN)",  # sweeps/appendix
+    ("motionmar_official", "none"): "MotionMAR (official weights)",  # weights=official
 }
+# Our methods scored against a paper row of another name: they sit under it, with its Δ.
+REPRODUCES = {"MotionMAR (official weights)": "MotionMAR"}
 BASELINES = {"mean_pose": "Mean pose"}
 NOT_METHODS = {"ground_truth"}  # scores 0 by construction: a check of the protocol, not a method
 
@@ -140,13 +143,20 @@ def describe(record: Mapping) -> dict | None:
     if record["kind"] == "train":
         meta = record.get("meta") or {}
         method = method_name(meta.get("model"), meta.get("ablation"))
+        if meta.get("recipe", "release") != "release":
+            method = f"{method} ({meta['recipe']} recipe)"
     elif record["kind"] == "evaluate":
         predictor = record.get("predictor") or "unknown predictor"
         if predictor in NOT_METHODS or record.get("split", "test") != "test":
             return None
         protocol = record.get("protocol", "online")
-        label = BASELINES.get(predictor, predictor.replace("_", " ").capitalize())
-        method = f"{label} (ours{'' if protocol == 'online' else f', {protocol}'})"
+        if predictor == "trained":  # mmar evaluate --predictor trained: a model's own label
+            meta = record.get("meta") or {}
+            label = method_name(meta.get("model"), meta.get("ablation"))
+            method = label if protocol == "online" else f"{label} ({protocol})"
+        else:
+            label = BASELINES.get(predictor, predictor.replace("_", " ").capitalize())
+            method = f"{label} (ours{'' if protocol == 'online' else f', {protocol}'})"
     else:
         return None
     data = record.get("data") or (record.get("config") or {}).get("data") or {}
@@ -272,13 +282,22 @@ def build_table(
     benches = (benches or {}) if spec.name == "efficiency" else {}  # rows of their own
     by_paper = {row["method"]: row for _, row in published.iterrows()}
     rank = {m: i for i, m in enumerate(spec.methods)}
-    ours_only = sorted((m for m in sizes.index if m not in by_paper), key=lambda m: rank.get(m, 99))
+    ours_only = sorted(
+        (m for m in sizes.index if m not in by_paper and REPRODUCES.get(m) not in by_paper),
+        key=lambda m: rank.get(m, 99),
+    )
     title = f"{spec.title} — {SETTING_LABELS.get(setting, f'data {setting!r}')}"
     table = Table(spec.name, setting, title, columns, counts={m: int(n) for m, n in sizes.items()})
-    for method in [*by_paper, *ours_only]:
+    order = [*by_paper, *ours_only]
+    for ours_method, paper_method in REPRODUCES.items():
+        if paper_method in order and ours_method in sizes.index:
+            order.insert(order.index(paper_method) + 1, ours_method)
+    for method in order:
         row = by_paper.get(method)
         if row is not None:
             table.rows.append([method, "paper", *(row[c] or "–" for c in columns)])
+        else:  # compared with the paper row it reproduces, if the table has it
+            row = by_paper.get(REPRODUCES.get(method))
         ours = pd.Series(math.nan, index=columns)
         if method in sizes.index:
             ours = means.loc[method]

@@ -38,6 +38,7 @@ from mmar.eval.metrics import DEFINITIONS, metric_collection
 from mmar.eval.protocol import PREDICT, PROTOCOLS, Predictor, posed_at_head, store_skeleton
 
 GT_ROTATIONS = ("raw", "targets")
+TRAINED = "trained"  # mmar evaluate --predictor trained: the config's own stages
 _FIELDS = ("targets", "trackers", "head", "aa")  # what scoring reads of a stored sequence
 
 
@@ -255,7 +256,13 @@ def _parser() -> argparse.ArgumentParser:
         nargs="*",
         help="Hydra overrides, e.g. data=amass_s1 data.amass_root=/data/AMASS",
     )
-    parser.add_argument("--predictor", choices=list(PREDICTORS), default="mean_pose")
+    parser.add_argument(
+        "--predictor",
+        choices=[*PREDICTORS, TRAINED],
+        default="mean_pose",
+        help=f"a baseline, or {TRAINED!r}: the config's trained stages (weights=official: the "
+        "imported release), never training any",
+    )
     parser.add_argument("--protocol", choices=PROTOCOLS, default="online")
     parser.add_argument("--gt-rotations", choices=GT_ROTATIONS, default="raw")
     parser.add_argument("--split", default="test")
@@ -267,19 +274,31 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cli(argv: list[str]) -> int:
-    """``mmar evaluate [hydra overrides] [--predictor mean_pose|ground_truth] [--protocol ...]``."""
+    """``mmar evaluate [hydra overrides] [--predictor mean_pose|ground_truth|trained] ...``."""
     from mmar.config import compose
     from mmar.data.prepare import prepare
     from mmar.eval.baselines import build_predictor
     from mmar.results import new_record, write_record
+    from mmar.utils import plain
 
     args = _parser().parse_intermixed_args(argv)
     cfg = compose("train", args.overrides)
     store = prepare(
         cfg.data, cfg.paths.cache_dir, cfg.prepare.workers, progress=not args.no_progress
     )
+    if args.predictor == TRAINED:
+        from mmar.pipeline import trained_predictor
+
+        predictor, refiner = trained_predictor(cfg, store)
+        trained = {
+            "meta": plain(cfg.meta),
+            "seed": int(cfg.seed),
+            "decoding": plain(cfg.generator.decoding),
+        }
+    else:
+        predictor, refiner, trained = build_predictor(args.predictor, store), None, {}
     evaluator = Evaluator(
-        build_predictor(args.predictor, store), protocol=args.protocol, window=cfg.data.window,
+        predictor, refiner, protocol=args.protocol, window=cfg.data.window,
         batch_windows=args.batch_windows, fps=cfg.data.fps, gt_rotations=args.gt_rotations,
     )  # fmt: skip
     result = evaluator.evaluate(store.split(args.split), args.max_sequences, not args.no_progress)
@@ -291,7 +310,7 @@ def cli(argv: list[str]) -> int:
         data={"name": m["name"], "protocol": m["protocol"], "variant": m["variant"],
               "counts": m["counts"], "store": str(store.path)},
         metrics=result.metrics, per_sequence=result.per_sequence.to_dict("records"),
-        seconds=result.seconds,
+        seconds=result.seconds, **trained,
     )  # fmt: skip
     path = write_record(record, args.out)
     sequences = len(result.per_sequence)
