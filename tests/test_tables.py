@@ -115,6 +115,32 @@ def test_seeds_are_averaged_jitter_scaled_and_compared(tmp_path):
     assert row(tables(one) / "main_s1.md", "MotionMAR", "ours")["MPJPE [cm]"] == "2.50"
 
 
+def test_official_weights_sit_under_the_papers_motionmar_row_with_their_difference(tmp_path):
+    train(tmp_path / "runs", model="motionmar_official", mpjpe=2.9)
+    train(tmp_path / "runs", mpjpe=3.4)
+    train(tmp_path / "runs", mpjpe=3.6, seed=1)
+    out = tables(tmp_path) / "main_s1.md"
+    methods = [(r[0], r[1]) for r in markdown_rows(out)[1:]]
+    at = methods.index(("MotionMAR", "paper"))
+    assert methods[at + 1 : at + 5] == [
+        ("MotionMAR", "ours, n=2"), ("MotionMAR", "Δ ours − paper"),
+        ("MotionMAR (official weights)", "ours, n=1"),
+        ("MotionMAR (official weights)", "Δ ours − paper"),
+    ]  # fmt: skip
+    assert row(out, "MotionMAR (official weights)", "Δ")["MPJPE [cm]"] == "+0.08"  # paper 2.82
+    assert row(out, "MotionMAR", "ours")["MPJPE [cm]"] == "3.50 ± 0.14"  # not pooled together
+
+
+def test_the_paper_recipe_is_a_method_of_its_own(tmp_path):
+    record = json.loads(train(tmp_path / "runs", mpjpe=4.0).read_text())
+    meta, metrics = {**record["meta"], "recipe": "paper"}, {**record["metrics"], "mpjpe": 5.0}
+    write_record({**record, "id": record["id"] + "-paper", "meta": meta, "metrics": metrics},
+                 tmp_path / "runs")  # fmt: skip
+    out = tables(tmp_path) / "main_s1.md"
+    assert row(out, "MotionMAR (paper recipe)", "ours")["MPJPE [cm]"] == "5.00"
+    assert row(out, "MotionMAR", "ours")["MPJPE [cm]"] == "4.00"  # the release recipe's own row
+
+
 def test_a_rerun_of_a_seed_replaces_the_older_record(tmp_path):
     runs = tmp_path / "runs"
     for stamp, mpjpe in (("20250101-000000", 9.0), ("20250102-000000", 2.0)):

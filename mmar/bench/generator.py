@@ -19,7 +19,7 @@ import time
 from functools import partial
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
@@ -47,9 +47,18 @@ def decoder_params(tokenizer: MotionTokenizer) -> int:
     return sum(count(part) for part in parts if part is not None)
 
 
+def _cpu_attention(query, key, value, *args, out_shape=None, **kwargs) -> int:
+    return sdpa_flop_count(query, key, value)
+
+
+# The counter knows the CUDA attention kernels; the CPU one that F.scaled_dot_product_attention
+# picks would otherwise count as 0 FLOPs.
+ATTENTION = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention}
+
+
 def flops(fn, *args) -> int:
-    """FLOPs of ``fn(*args)`` (``torch.utils.flop_counter``)."""
-    counter = FlopCounterMode(display=False)
+    """FLOPs of ``fn(*args)`` (``torch.utils.flop_counter``, attention on the CPU included)."""
+    counter = FlopCounterMode(display=False, custom_mapping=ATTENTION)
     with counter:
         fn(*args)
     return counter.get_total_flops()

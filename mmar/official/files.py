@@ -62,7 +62,7 @@ class ReleaseFiles:
 def setting_folder(folder: Path, setting: str) -> Path:
     """``outputs/S1`` itself, or the ``S1`` folder inside ``outputs``."""
     inner = folder / setting.upper()
-    return inner if (inner / FILES["tokenizer"]).exists() or inner.is_dir() else folder
+    return inner if inner.is_dir() else folder
 
 
 def load(path: Path) -> Any:

@@ -2,8 +2,9 @@
 
 Each training window is tokenised on the fly by the frozen tokenizer; MAN sees the trackers and,
 by teacher forcing, the cumulative ``f_hat`` of the coarser scales, and predicts every scale's
-tokens. The release extracts those tokens with the tokenizer left in train mode (dropout on), so
-its targets are noisy; here the tokenizer is in eval mode, and its tokens are the ones it decodes.
+tokens, in float32 outside any autocast as the release extracts them. The release leaves its
+tokenizer in train mode for this but builds it with dropout 0 (``--vqvae_dropout 0.0`` in its VAR
+files' args), which is the eval mode used here: the tokens are the ones the tokenizer decodes.
 
 Loss: cross-entropy per position, no label smoothing, weighted by ``loss.scale_weighting``:
 ``"positions"`` (the release) averages over all ``L`` positions, so scales weigh 5:10:20;
