@@ -112,6 +112,7 @@ refiner:
 
 eval:
   protocol: online              # online (MotionMAR, SAGE) | offline (AGRoL)
+  device: auto                  # auto: the GPU when the trainer uses one, else cpu | cpu | cuda
   batch_windows: 1024
   gt_rotations: raw             # raw: the stored axis-angle (published); targets: from the 6D targets
   max_sequences: null

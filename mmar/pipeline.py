@@ -247,7 +247,23 @@ def trained_predictor(cfg: DictConfig, store: MotionStore):
     """The family's predictor and refiner from the config's trained (or imported) stages."""
     check_config(cfg)
     runs = trained_stages(cfg, store)
-    return FAMILIES[cfg.family].predictor({n: r.entry for n, r in runs.items()}, cfg)
+    return evaluated_models(cfg, runs)
+
+
+def evaluated_models(cfg: DictConfig, runs: Mapping[str, StageRun]):
+    """The family's predictor and refiner of ``runs``, on the evaluation device."""
+    predictor, refiner = FAMILIES[cfg.family].predictor({n: r.entry for n, r in runs.items()}, cfg)
+    device = eval_device(cfg)
+    return predictor.to(device), None if refiner is None else refiner.to(device)
+
+
+def eval_device(cfg: DictConfig) -> torch.device:
+    """``eval.device``; ``auto``: the GPU when the trainer uses one (and CUDA is there), else CPU."""
+    wanted = cfg.eval.get("device") or "auto"
+    if wanted == "auto":
+        gpu = cfg.trainer.accelerator == "gpu" and torch.cuda.is_available()
+        wanted = "cuda" if gpu else "cpu"
+    return torch.device(wanted)
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -369,7 +385,7 @@ def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
             runs[name] = run_stage(name, family.stages[name], cfg, store, runs, loggers)
         timings[name] = runs[name].seconds
 
-    predictor, refiner = family.predictor({n: r.entry for n, r in runs.items()}, cfg)
+    predictor, refiner = evaluated_models(cfg, runs)
     evaluator = Evaluator(
         predictor, refiner, protocol=cfg.eval.protocol, window=cfg.data.window,
         batch_windows=cfg.eval.batch_windows, fps=cfg.data.fps, gt_rotations=cfg.eval.gt_rotations,

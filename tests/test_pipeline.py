@@ -196,3 +196,14 @@ def test_the_tokenizer_trains_in_float32_under_a_mixed_precision_trainer():
     assert stage_config("tokenizer", gpu)[2] == stage_config("tokenizer", cpu)[2]
     assert stage_config("generator", gpu)[2]["precision"] == "16-mixed"
     assert stage_config("refiner", gpu)[2]["precision"] == "16-mixed"
+
+
+def test_evaluation_runs_where_the_trainer_runs_unless_told():
+    import torch
+
+    from mmar.pipeline import eval_device
+
+    assert eval_device(compose("train")).type == "cpu"
+    assert eval_device(compose("train", ["eval.device=cpu", "trainer=gpu"])).type == "cpu"
+    gpu = eval_device(compose("train", ["trainer=gpu"]))
+    assert gpu.type == ("cuda" if torch.cuda.is_available() else "cpu")
