@@ -13,7 +13,7 @@ import torch
 
 from mmar.config import compose
 from mmar.models.transformer import sinusoidal_positions
-from mmar.official import OfficialWeightsError, cli, import_official
+from mmar.official import OfficialWeightsError, cli, import_official, official_entries
 from mmar.official.convert import _block_causal
 from mmar.pipeline import run
 from tests.conftest import TINY, job_overrides
@@ -116,6 +116,9 @@ def test_published_layouts_import_with_their_parameter_counts(tmp_path, official
     tracked = {"s2": 4}.get(setting, 3)
     config = torch.load(entries["generator"].model_file, weights_only=True)["config"]
     assert (config["tracker_joints"], config["width"], config["depth"]) == (tracked, 512, 8)
+    # the README's command: experiment=paper_sN describes exactly these networks
+    cfg = compose("train", [f"experiment=paper_{setting}", "weights=official"])
+    assert official_entries(cfg, tmp_path / "cache") == entries
 
 
 # --- errors name the file and the key ----------------------------------------------------------
