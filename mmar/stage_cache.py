@@ -25,7 +25,7 @@ import torch
 from mmar.utils import atomic_write, stable_hash, write_json
 
 log = logging.getLogger(__name__)
-CACHE_VERSION = 2  # bump when a stage's training changes in a way its config does not show
+CACHE_VERSION = 3  # bump when a stage's training changes in a way its config does not show
 
 
 @dataclass(frozen=True)

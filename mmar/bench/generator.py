@@ -57,10 +57,17 @@ ATTENTION = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_at
 
 
 def flops(fn, *args) -> int:
-    """FLOPs of ``fn(*args)`` (``torch.utils.flop_counter``, attention on the CPU included)."""
+    """FLOPs of ``fn(*args)`` (``torch.utils.flop_counter``, attention on the CPU included). The
+    fused inference kernel of ``nn.TransformerEncoderLayer`` (SAGE's stacks) is invisible to the
+    counter, so counting runs that layer's plain path (the same products)."""
     counter = FlopCounterMode(display=False, custom_mapping=ATTENTION)
-    with counter:
-        fn(*args)
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        with counter:
+            fn(*args)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
     return counter.get_total_flops()
 
 

@@ -28,7 +28,7 @@ from mmar.data.features import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.sage_diffusion import LatentDenoiser
 from mmar.models.tokenizer import ROT6D
-from mmar.models.transformer import TransformerStack
+from mmar.models.transformer import TorchTransformerStack
 
 
 @dataclass
@@ -56,7 +56,7 @@ class FullBodyDecoder(nn.Module):
         super().__init__()
         self.config = config
         inputs = 2 * config.latent_dim + config.tracker_joints * config.tracker_dim
-        self.stack = TransformerStack(inputs, config.layers, config)
+        self.stack = TorchTransformerStack(inputs, config.layers, config)
         self.head = nn.Linear(config.width, NUM_JOINTS * ROT6D)
 
     def forward(self, upper: Tensor, lower: Tensor, trackers: Tensor) -> Tensor:

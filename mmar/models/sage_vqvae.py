@@ -5,10 +5,10 @@ and joints 3, 6, 9, 12-21: 14 joints) and the lower body (the root and the legs,
 5, 7, 8, 10, 11: 9 joints). A part VQ-VAE (:class:`PartVQVAE`):
 
 - encoder: per frame the part's 6D rotations and the window's trackers, flattened, -> Linear + sine
-  positions -> ``enc_layers`` pre-norm Transformer layers (:class:`TransformerStack`) ->
+  positions -> ``enc_layers`` pre-norm Transformer layers (:class:`~mmar.models.transformer.TorchTransformerStack`) ->
   Linear(width -> code_dim): one latent per frame, ``z_e [B, 20, C]``;
 - a plain vector quantiser (:class:`VectorQuantizer`) -> ``z_q [B, 20, C]``;
-- decoder: ``z_q`` -> TransformerStack -> Linear to the part's 6D rotations.
+- decoder: ``z_q`` -> TorchTransformerStack -> Linear to the part's 6D rotations.
 
 Published sizes: width 256, 4 + 4 layers, a 512 x 384 codebook. ``tokenizer="tmt"`` (the
 ``sage_tmt`` ablation) builds MotionMAR's TMT tokenizer over the part's joints instead
@@ -34,7 +34,7 @@ from mmar.body import GROUPS, NUM_JOINTS
 from mmar.data.features import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.tokenizer import ROT6D, MotionTokenizer, TokenizerConfig, TokenizerOutput
-from mmar.models.transformer import TransformerStack
+from mmar.models.transformer import TorchTransformerStack
 
 PARTS: dict[str, tuple[int, ...]] = {
     "upper": (*GROUPS["root"], *GROUPS["upper"]),
@@ -158,12 +158,12 @@ class PartVQVAE(nn.Module):
         self.config, self.num_joints = config, num_joints
         pose_dim = num_joints * ROT6D
         tracker_dim = config.tracker_joints * config.tracker_dim
-        self.encoder = TransformerStack(pose_dim + tracker_dim, config.enc_layers, config)
+        self.encoder = TorchTransformerStack(pose_dim + tracker_dim, config.enc_layers, config)
         self.to_code = nn.Linear(config.width, config.code_dim)
         self.quantizer = VectorQuantizer(
             config.codebook_size, config.code_dim, config.beta, config.restart_after
         )
-        self.decoder = TransformerStack(config.code_dim, config.dec_layers, config)
+        self.decoder = TorchTransformerStack(config.code_dim, config.dec_layers, config)
         self.head = nn.Linear(config.width, pose_dim)
 
     def encode(self, motion: Tensor, trackers: Tensor) -> Tensor:

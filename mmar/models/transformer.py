@@ -1,4 +1,4 @@
-"""The Transformer stacks of the TMT VQ-VAE (and of SAGE's networks): GPT-style pre-norm blocks.
+"""The Transformer stacks of the TMT VQ-VAE (GPT-style pre-norm blocks) and of SAGE's networks.
 
 One stack: Linear(in -> width) [-> embedding dropout] + sine positions -> ``num_layers`` blocks ->
 LayerNorm -> bias-free Linear(width -> width). A block is ``x + drop(attn(LN(x)))`` then
@@ -112,3 +112,30 @@ class TransformerStack(nn.Module):
         for block in self.blocks:
             x = block(x)
         return self.out(self.norm(x))
+
+
+class TorchTransformerStack(nn.Module):
+    """SAGE's stacks, as SAGE's networks have always been built here: the same layout (Linear in
+    + sine positions -> pre-norm GELU layers -> LayerNorm -> bias-free Linear) on
+    ``nn.TransformerEncoderLayer``, with torch's dropout (the FFN hidden layer too) and init
+    (every layer a copy of the first). Kept apart so that matching the MotionMAR release leaves
+    SAGE's training as it was."""
+
+    def __init__(self, in_dim: int, num_layers: int, config: StackConfig) -> None:
+        super().__init__()
+        width = config.width
+        self.proj = nn.Linear(in_dim, width)
+        self.register_buffer(
+            "positions", sinusoidal_positions(config.window, width), persistent=False
+        )
+        layer = nn.TransformerEncoderLayer(
+            width, config.heads, config.ffn_ratio * width, config.dropout, activation="gelu",
+            batch_first=True, norm_first=True,
+        )  # fmt: skip
+        self.layers = nn.TransformerEncoder(
+            layer, num_layers, norm=nn.LayerNorm(width), enable_nested_tensor=False
+        )
+        self.out = nn.Linear(width, width, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.layers(self.proj(x) + self.positions))

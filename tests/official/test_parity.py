@@ -4,10 +4,10 @@
 sizes) and what the release's code computes from them (README there). The imported mmar modules
 run in float32 as the release does: their rounding then follows the release's closely (in float64
 the guided logits differ from the release's float32 ones by 1.3e-5, the release's own rounding).
-Measured on the 2-core AMD EPYC, 2 threads: VQ-VAE outputs 1.0e-6, teacher-forced logits 3.6e-6,
-generated logits 3.8e-6 / 4.8e-6 / 6.4e-6 (argmax / soft / top-8 with guidance 1.5), online
-outputs 1.2e-6 / 1.4e-6 / 6.0e-6 (the release's own batch-1 vs batch-64 outputs differ by up to
-5.9e-6), refiner 0.
+Measured on the 2-core AMD EPYC, 2 threads: VQ-VAE encoder and latent 1.7e-6, decoded 9.5e-7,
+teacher-forced logits 3.6e-6, generated logits 3.8e-6 / 4.8e-6 / 6.4e-6 (argmax / soft / top-8
+with guidance 1.5), online outputs 1.2e-6 / 1.4e-6 / 6.0e-6 (the release's own batch-1 vs batch-64
+outputs differ by up to 5.9e-6), refiner 0.
 """
 
 from __future__ import annotations
