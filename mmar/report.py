@@ -30,8 +30,13 @@ def print_record(record: Mapping[str, Any]) -> None:
     console = Console()
     console.print(table)
     stages = ", ".join(
-        f"{name} " + ("(cached)" if stage["cached"] else f"{stage['seconds']:.0f} s")
-        for name, stage in record.get("stages", {}).items()
+        f"{name} {_provenance(stage)}" for name, stage in record.get("stages", {}).items()
     )
     console.print(f"stages: {stages}; total {record['timings']['total']:.0f} s")
     console.print(f"record: {record['path']}")
+
+
+def _provenance(stage: dict) -> str:
+    if str(stage.get("key", "")).startswith("official-"):
+        return "(imported)"  # weights=official: the release's weights
+    return "(cached)" if stage["cached"] else f"{stage['seconds']:.0f} s"

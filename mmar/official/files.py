@@ -62,7 +62,15 @@ class ReleaseFiles:
 def setting_folder(folder: Path, setting: str) -> Path:
     """``outputs/S1`` itself, or the ``S1`` folder inside ``outputs``."""
     inner = folder / setting.upper()
-    return inner if inner.is_dir() else folder
+    if inner.is_dir():
+        return inner
+    others = sorted(p.name for p in folder.glob("S[123]") if p.is_dir())
+    if others and not (folder / FILES["tokenizer"]).exists():
+        raise OfficialWeightsError(
+            f"{folder}: no {setting.upper()} folder (it holds {', '.join(others)}); point at the "
+            f"folder that holds {setting.upper()}/, or at {setting.upper()}/ itself"
+        )
+    return folder
 
 
 def load(path: Path) -> Any:

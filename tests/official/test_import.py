@@ -137,6 +137,11 @@ def test_a_missing_file(release):
     assert str(release / REF) in message and "not found" in message
 
 
+def test_a_folder_without_the_setting(release):
+    message = import_error(release.parent, "s2")  # outputs/ holds S1 only
+    assert str(release.parent) in message and "no S2 folder (it holds S1)" in message
+
+
 def test_a_truncated_file(release):
     data = (release / VQ).read_bytes()
     (release / VQ).write_bytes(data[: len(data) // 2])
