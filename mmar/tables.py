@@ -22,11 +22,11 @@ from pathlib import Path
 
 import pandas as pd
 
+from mmar.data.protocols import PAPER_SETTINGS
 from mmar.paths import RESULTS_DIR
 from mmar.results import load_records
 from mmar.utils import atomic_write
 
-PAPER_SETTINGS = {"amass_s1": "s1", "amass_s2": "s2", "amass_s3": "s3", "gorp": "gorp"}
 SETTING_LABELS = {
     "s1": "AMASS S1 (head and hand trackers)",
     "s2": "AMASS S2 (head, hands and pelvis)",
@@ -124,6 +124,13 @@ def method_name(model: str | None, ablation: str | None) -> str:
     return base if ablation == "none" else f"{base} [{ablation}]"
 
 
+def model_label(meta: Mapping) -> str:
+    """A trained model's method: its model and ablation, and its recipe when not the release's."""
+    method = method_name(meta.get("model"), meta.get("ablation"))
+    recipe = meta.get("recipe") or "release"
+    return method if recipe == "release" else f"{method} ({recipe} recipe)"
+
+
 def setting_of(data: Mapping) -> str:
     """s1/s2/s3/gorp for the paper's data; other data apart, synthetic under an AMASS name too."""
     name = data.get("name") or "unknown"
@@ -141,18 +148,14 @@ def _tracks_pelvis(data: Mapping) -> bool:
 def describe(record: Mapping) -> dict | None:
     """A record as one row: setting, method, seed and values in the paper's units (None: skip)."""
     if record["kind"] == "train":
-        meta = record.get("meta") or {}
-        method = method_name(meta.get("model"), meta.get("ablation"))
-        if meta.get("recipe", "release") != "release":
-            method = f"{method} ({meta['recipe']} recipe)"
+        method = model_label(record.get("meta") or {})
     elif record["kind"] == "evaluate":
         predictor = record.get("predictor") or "unknown predictor"
         if predictor in NOT_METHODS or record.get("split", "test") != "test":
             return None
         protocol = record.get("protocol", "online")
         if predictor == "trained":  # mmar evaluate --predictor trained: a model's own label
-            meta = record.get("meta") or {}
-            label = method_name(meta.get("model"), meta.get("ablation"))
+            label = model_label(record.get("meta") or {})
             method = label if protocol == "online" else f"{label} ({protocol})"
         else:
             label = BASELINES.get(predictor, predictor.replace("_", " ").capitalize())

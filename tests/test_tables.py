@@ -141,6 +141,18 @@ def test_the_paper_recipe_is_a_method_of_its_own(tmp_path):
     assert row(out, "MotionMAR", "ours")["MPJPE [cm]"] == "4.00"  # the release recipe's own row
 
 
+def test_mmar_evaluate_of_a_trained_model_takes_the_models_label_and_recipe(tmp_path):
+    record = new_record(
+        "evaluate", "trained", predictor="trained", protocol="online", split="test", seed=3,
+        meta={"model": "motionmar", "ablation": "no_mrn", "recipe": "paper"},
+        data={"name": "amass_s1", "source": "amass", "tracked_joints": [15, 20, 21]},
+        metrics={**METRICS, "mpjpe": 6.5},
+    )  # fmt: skip
+    write_record(record, tmp_path / "runs")
+    out = tables(tmp_path) / "main_s1.md"
+    assert row(out, "MotionMAR w/o MRN (paper recipe)", "ours")["MPJPE [cm]"] == "6.50"
+
+
 def test_a_rerun_of_a_seed_replaces_the_older_record(tmp_path):
     runs = tmp_path / "runs"
     for stamp, mpjpe in (("20250101-000000", 9.0), ("20250102-000000", 2.0)):

@@ -19,6 +19,9 @@ AMASS_SUBSETS = (
     "MPI_HDM05", "MPI_Limits", "MPI_mosh", "SFU", "TotalCapture", "Transitions_mocap",
 )  # fmt: skip
 
+# The data configs of the paper's settings (conf/data/<name>) -> the setting's name.
+PAPER_SETTINGS = {"amass_s1": "s1", "amass_s2": "s2", "amass_s3": "s3", "gorp": "gorp"}
+
 WHERE_TO_GET = (
     "S1/S2 lists: data_split/<subset>/{train,test}_split.txt of github.com/eth-siplab/AvatarPoser "
     "(saved as S1/<subset>_{train,test}.txt, shape.npz lines removed); S3 lists: "

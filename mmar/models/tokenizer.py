@@ -11,7 +11,7 @@ tracker input.
 
 The stacks are :class:`~mmar.models.transformer.TransformerStack` (GPT-style pre-norm blocks with
 the release's dropout layout and N(0, 0.02) init). :mod:`mmar.official` maps the release's
-checkpoint onto these modules; its outputs are reproduced to 1e-5 (tests/test_official.py).
+checkpoint onto these modules; its outputs are reproduced to 1e-5 (tests/official/).
 
 The defaults are the S1/S2 preset; S3 is ``codebook_size=2048, code_dim=256, enc_layers=6,
 dec_layers=6``. ``continuous=True`` is the ``continuous_ae`` ablation (see the quantiser).
@@ -30,7 +30,6 @@ from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
 from mmar.models.transformer import TransformerStack
 
 ROT6D = 6
-INIT_STD = 0.02  # the release's init of the Transformer stacks (minGPT's)
 
 
 @dataclass
@@ -88,16 +87,14 @@ class MotionTokenizer(nn.Module):
         self.config = config
         pose_dim = config.num_joints * ROT6D
         code_dim, width = config.code_dim, config.width
-        self.encoder = TransformerStack(pose_dim, config.enc_layers, config, init_std=INIT_STD)
+        self.encoder = TransformerStack(pose_dim, config.enc_layers, config)
         self.to_code = nn.Linear(width, code_dim)
         self.quantizer = self.quantizer_class(config.quantizer_config())
         self.tracker_proj = None
         if config.decoder_trackers:
             self.tracker_proj = nn.Linear(config.tracker_joints * config.tracker_dim, code_dim)
         decoder_in = 2 * code_dim if config.decoder_trackers else code_dim
-        self.decoder = TransformerStack(
-            decoder_in, config.dec_layers, config, embed_dropout=True, init_std=INIT_STD
-        )
+        self.decoder = TransformerStack(decoder_in, config.dec_layers, config, embed_dropout=True)
         self.head = nn.Sequential(nn.Linear(width, width), nn.ReLU(), nn.Linear(width, pose_dim))
 
     def forward(self, motion: Tensor, trackers: Tensor | None = None) -> TokenizerOutput:

@@ -6,10 +6,10 @@ LayerNorm -> bias-free Linear(width -> width). A block is ``x + drop(attn(LN(x))
 
 Dropout follows the release's layout (issue 12): the attention weights and both residual branches
 are dropped, the MLP's hidden layer is not; the decoder stack also drops its input embedding
-before the positions are added (``embed_dropout=True``). ``init_std`` (the release's VQ-VAE: 0.02)
-draws every Linear weight inside the blocks and the output Linear from N(0, std) with zero biases;
-``None`` keeps PyTorch's defaults. The input Linear is outside what the release initialises (its
-``emb`` / ``post_quant_emb`` sit beside the stacks), so it keeps PyTorch's default either way.
+before the positions are added (``embed_dropout=True``). Every Linear weight inside the blocks and
+the output Linear start at N(0, 0.02) with zero biases, as the release initialises its VQ-VAE
+stacks (minGPT's init). The input Linear is outside what the release initialises (its ``emb`` /
+``post_quant_emb`` sit beside the stacks), so it keeps PyTorch's default.
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ from typing import Protocol
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+INIT_STD = 0.02
 
 
 class StackConfig(Protocol):
@@ -82,7 +84,6 @@ class TransformerStack(nn.Module):
         num_layers: int,
         config: StackConfig,
         embed_dropout: bool = False,
-        init_std: float | None = None,
     ) -> None:
         super().__init__()
         width = config.width
@@ -96,14 +97,13 @@ class TransformerStack(nn.Module):
         )
         self.norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, width, bias=False)
-        if init_std is not None:
-            self._init_weights(init_std)
+        self._init_weights()
 
     @torch.no_grad()
-    def _init_weights(self, std: float) -> None:
+    def _init_weights(self) -> None:
         for module in [*self.blocks.modules(), self.out]:
             if isinstance(module, nn.Linear):
-                nn.init.normal_(module.weight, std=std)
+                nn.init.normal_(module.weight, std=INIT_STD)
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
 

@@ -8,7 +8,7 @@ together (:mod:`mmar.official.files`), and writes three stage entries,
 stage has. ``python train.py experiment=paper_s1 weights=official`` then evaluates them with no
 training (:func:`official_entries`), after checking that the config describes the same networks.
 
-The imported modules reproduce the release's own outputs to 1e-5 (``tests/test_official.py``
+The imported modules reproduce the release's own outputs to 1e-5 (``tests/official/``
 against ``../shared/reference/official``).
 """
 
@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from mmar.data.protocols import PAPER_SETTINGS
 from mmar.official.convert import (
     OfficialWeightsError,
     convert,
@@ -38,7 +39,6 @@ from mmar.stage_cache import StageEntry
 
 __all__ = ["SETTINGS", "OfficialWeightsError", "import_official", "official_entries"]
 STAGES = ("tokenizer", "generator", "refiner")
-DATA_SETTINGS = {"amass_s1": "s1", "amass_s2": "s2", "amass_s3": "s3"}  # data.name -> setting
 # Fields that shape training only (dropout, initialisation, codebook upkeep): the weights do not
 # show them and evaluation does not use them, so a config may differ there.
 TRAINING_ONLY = {
@@ -113,7 +113,7 @@ def import_official(folder: str | Path, setting: str, cache: str | Path) -> dict
 
 
 def official_setting(weights: Mapping, data: Mapping) -> str:
-    setting = weights.get("setting") or DATA_SETTINGS.get(str(data.get("name")))
+    setting = weights.get("setting") or PAPER_SETTINGS.get(str(data.get("name")))
     if setting not in SETTINGS:
         raise ValueError(
             f"weights=official: no published setting for data {data.get('name')!r}; set "
