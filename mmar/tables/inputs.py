@@ -1,0 +1,101 @@
+"""What ``mmar tables`` reads: results records as one row each, the paper's CSV, bench JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+import pandas as pd
+
+from mmar.tables.specs import BASELINES, COLUMNS, NOT_METHODS, model_label, setting_of
+
+
+def describe(record: Mapping) -> dict | None:
+    """A record as one row: setting, method, seed and values in the paper's units (None: skip)."""
+    if record["kind"] == "train":
+        method = model_label(record.get("meta") or {})
+    elif record["kind"] == "evaluate":
+        predictor = record.get("predictor") or "unknown predictor"
+        if predictor in NOT_METHODS or record.get("split", "test") != "test":
+            return None
+        protocol = record.get("protocol", "online")
+        if predictor == "trained":  # mmar evaluate --predictor trained: a model's own label
+            label = model_label(record.get("meta") or {})
+            method = label if protocol == "online" else f"{label} ({protocol})"
+        else:
+            label = BASELINES.get(predictor, predictor.replace("_", " ").capitalize())
+            method = f"{label} (ours{'' if protocol == 'online' else f', {protocol}'})"
+    else:
+        return None
+    data = record.get("data") or (record.get("config") or {}).get("data") or {}
+    seed = record.get("seed")
+    row = {
+        "id": record["id"], "status": record.get("status", "ok"), "setting": setting_of(data),
+        "method": method, "seed": "none" if seed is None else str(seed),
+        "error": record.get("error", ""),
+    }  # fmt: skip
+    tracked = data.get("tracked_joints")  # a failed run's unresolved config may hold a string
+    row["trackers"] = len(tracked) if isinstance(tracked, list) else 0
+    if row["status"] != "ok":
+        return row
+    metrics = record.get("metrics")
+    if not isinstance(metrics, Mapping) or not metrics:
+        raise ValueError(f"{record.get('path') or record['id']}: status 'ok' but no metrics")
+    for column, (key, _) in COLUMNS.items():
+        value = metrics.get(key) if key else None
+        row[column] = math.nan if value is None else float(value) / (100 if key == "jitter" else 1)
+    counted = (record.get("parameters") or {}).get("counted")
+    row["Params_M"] = counted / 1e6 if counted else math.nan
+    return row
+
+
+def records_frame(records: list[Mapping]) -> pd.DataFrame:
+    """Every usable record; an ok rerun of a (setting, method, seed) replaces the older one."""
+    columns = ["id", "status", "setting", "method", "seed", "error", "trackers", *COLUMNS]
+    frame = pd.DataFrame([r for r in map(describe, records) if r is not None], columns=columns)
+    ok = frame[frame["status"] == "ok"]
+    latest = ~ok.duplicated(["setting", "method", "seed"], keep="last")
+    return pd.concat([ok[latest], frame[frame["status"] != "ok"]], ignore_index=True)
+
+
+def read_paper(path: Path) -> pd.DataFrame:
+    """The paper's CSV as text, so every published number is printed as published."""
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: the paper's numbers are missing (results/paper/README.md)")
+    paper = pd.read_csv(path, dtype=str, keep_default_na=False)
+    missing = {"table", "method", *COLUMNS} - set(paper.columns)
+    if missing:
+        raise ValueError(f"{path}: not the paper's results CSV (no columns {sorted(missing)})")
+    return paper
+
+
+# `mmar bench <name>` -> (the method it measures, what its GFLOPs count, its (FLOPs, timings))
+BENCHES = {
+    "generator": ("MotionMAR", "MAN + decoder, the released S1 preset, soft decoding",
+                  lambda b: (b["soft"]["flops_per_window"]["man_plus_decoder"], b["soft"]["timing"])),
+    "sage": ("SAGE", "both denoisers (DDIM, 5 steps each) + decoder, the published preset",
+             lambda b: (b["flops_per_window"]["predictor"], b["timing"])),
+}  # fmt: skip
+
+
+def read_bench(path: Path) -> dict | None:
+    """GFLOPs and FPS of a method's preset from ``mmar bench generator`` or ``mmar bench sage``."""
+    if not Path(path).is_file():
+        return None
+    try:
+        bench = json.loads(Path(path).read_text())
+        kind = bench.get("benchmark", "generator")
+        method, what, figures = BENCHES[kind]
+        flops, timing = figures(bench)
+        batch = min(timing, key=int)  # batch 1: one window per output frame, as when streaming
+        fps = float(timing[batch]["windows_per_second"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        known = " or ".join(f"`mmar bench {k}`" for k in BENCHES)
+        raise ValueError(f"{path}: not a {known} result ({err!r})") from err
+    device = bench.get("device") or bench.get("machine", {}).get("device", "unknown device")
+    if device == "cpu":
+        device = f"CPU, {bench.get('threads', '?')} threads"
+    return {"method": method, "what": what, "GFLOPs": flops / 1e9, "FPS": fps, "device": device,
+            "batch": batch, "name": kind}  # fmt: skip
