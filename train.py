@@ -14,9 +14,11 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-import mmar.config  # noqa: F401  (registers the resolvers conf/ uses)
-from mmar.pipeline import Loggers, failure_record, output_dir, run
+import mmar.config  # noqa: F401  (registers the resolvers and structured configs conf/ uses)
+from mmar.loggers import Loggers, output_dir
+from mmar.pipeline import run
 from mmar.report import print_record
+from mmar.results import failure_record
 
 log = logging.getLogger("mmar")
 

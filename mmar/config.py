@@ -1,13 +1,16 @@
-"""Hydra configuration: the resolvers ``conf/`` uses, and composing it outside ``train.py``."""
+"""Hydra configuration: the resolvers and structured configs ``conf/`` uses, and composing it
+outside ``train.py``."""
 
 from __future__ import annotations
 
 from omegaconf import DictConfig, OmegaConf
 
+from mmar.families import register
 from mmar.paths import CONF_DIR
 
 # `${len:${data.tracked_joints}}`: model sizes that follow the data (3 or 4 trackers).
 OmegaConf.register_new_resolver("len", lambda value: len(value), replace=True)
+register()  # the families' section dataclasses: conf/model/<family>.yaml builds on them
 
 
 def compose(config_name: str = "train", overrides: list[str] | None = None) -> DictConfig:

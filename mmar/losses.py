@@ -7,17 +7,16 @@ position of each tracked joint at ``12:15``. Positions are in metres, rotations 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import roma
+import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from mmar.body import GROUPS, NUM_JOINTS, Skeleton
 from mmar.body.rotations import sixd_to_axis_angle, sixd_to_rotmat, wrap_axis_angle
-
-POSITION = slice(12, 15)  # a tracker feature's world position
-HEAD = GROUPS["head"][0]
+from mmar.layout import HEAD, POSITION
 
 
 def smooth_l1(pred: Tensor, target: Tensor) -> Tensor:
@@ -202,3 +201,31 @@ def jitter(positions: Tensor) -> Tensor:
             f"jitter: need [B, T, ..., 3] with T >= 4 frames, got {tuple(positions.shape)}"
         )
     return root_relative(positions).diff(n=3, dim=1).norm(dim=-1).mean()
+
+
+def body_terms(
+    pred6d: Tensor,
+    batch: Mapping[str, Tensor],
+    weights: Mapping[str, float],
+    skeleton: Skeleton,
+    tracked_joints: tuple[int, ...],
+) -> dict[str, Tensor]:
+    """The unweighted full-body terms with a non-zero weight: 6D reconstruction (the root weighted
+    by ``root_weight``), 6D velocity, root-relative FK joints and the head-aligned wrists."""
+    targets = batch["targets"]
+    terms = {}
+    if weights["rec"]:
+        terms["rec"] = rotation_reconstruction(pred6d, targets, weights["root_weight"])
+    if weights["velocity"]:
+        terms["velocity"] = velocity(pred6d, targets)
+    if weights["local_joints"] or weights["hands"]:
+        with torch.autocast(pred6d.device.type, enabled=False):  # FK in float32
+            rotmats = sixd_to_rotmat(pred6d.float())
+            positions = fk_positions(rotmats, skeleton)
+        if weights["local_joints"]:
+            terms["local_joints"] = local_joints(positions, batch["positions"])
+        if weights["hands"]:
+            terms["hands"] = hand_alignment(
+                rotmats, batch["trackers"], skeleton, tracked_joints, positions
+            )
+    return terms

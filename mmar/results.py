@@ -101,3 +101,57 @@ def load_records(directory: str | Path = RUNS_DIR, kind: str | None = None) -> l
         if kind is None or record["kind"] == kind:
             records.append(record)
     return records
+
+
+def train_record(
+    cfg, family, store, fingerprint: str, runs: Mapping, result, timings: dict
+) -> dict:
+    """The record of a finished ``python train.py`` job (written, its ``path`` set)."""
+    from omegaconf import OmegaConf
+
+    from mmar.loggers import run_label
+    from mmar.utils import plain
+
+    m = store.manifest
+    data = {
+        "name": cfg.data.name, "source": cfg.data.get("source"), "protocol": m["protocol"],
+        "variant": m["variant"], "counts": m["counts"], "frames": m["frames"], "store": str(store.path),
+        "fingerprint": fingerprint, "tracked_joints": m["tracked_joints"],
+        "synthetic": cfg.data.get("source") == "synthetic",
+    }  # fmt: skip
+    record = new_record(
+        "train", run_label(cfg), status="ok", meta=plain(cfg.meta), seed=int(cfg.seed), data=data,
+        metrics=result.metrics, per_sequence=result.per_sequence.to_dict("records"),
+        stages={n: {"key": r.entry.key, "path": str(r.entry.path), "cached": r.cached,
+                    "seconds": r.seconds, "parameters": r.parameters} for n, r in runs.items()},
+        parameters={"counted": sum(runs[n].parameters for n in family.counted if n in runs),
+                    **{n: r.parameters for n, r in runs.items()}},
+        timings=timings, eval={"protocol": cfg.eval.protocol, "frames": result.frames,
+                               "seconds_per_1000_frames": 1000 * result.seconds / max(result.frames, 1)},
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )  # fmt: skip
+    record["path"] = str(write_record(record, results_dir(cfg) / "runs"))
+    return record
+
+
+def failure_record(cfg, error: BaseException) -> dict:
+    """The record of a job that failed: its config and the error, so a sweep's table shows the gap."""
+    import traceback
+
+    from omegaconf import OmegaConf
+
+    from mmar.loggers import run_label
+    from mmar.utils import plain
+
+    record = new_record(
+        "train", run_label(cfg), status="failed", meta=plain(cfg.meta), seed=int(cfg.seed),
+        error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc(),
+        metrics={}, config=OmegaConf.to_container(cfg, resolve=False),
+    )  # fmt: skip
+    record["path"] = str(write_record(record, results_dir(cfg) / "runs"))
+    return record
+
+
+def results_dir(cfg) -> Path:
+    """``paths.results_dir``, else ``<repo>/results``."""
+    return Path(cfg.paths.results_dir).expanduser() if cfg.paths.get("results_dir") else RESULTS_DIR

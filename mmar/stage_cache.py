@@ -1,8 +1,9 @@
 """Content-addressed stage cache (DESIGN.md §9).
 
 A trained stage lives in ``<cache>/stages/<name>/<key>/`` where ``key`` hashes everything that
-determines it: its own config, the data fingerprint, the seed and the keys of the stages it was
-trained from. A sweep over generator or refiner ablations therefore trains the tokenizer once. The
+determines its weights: its own config without the cadence of validation, logging and
+checkpoints (:data:`mmar.stages.config.CADENCE`), the data fingerprint, the seed, the precision
+and the keys of the stages it was trained from. A sweep over generator or refiner ablations therefore trains the tokenizer once. The
 folder holds ``model.pt`` (the finished product — its presence means "done"), ``spec.json`` (what was
 hashed, for humans), ``checkpoints/last.ckpt`` while training (resume after an interrupt) and
 ``.lock``: jobs that need the same stage at the same time wait on it instead of training it twice.
@@ -20,12 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
+from torch import nn
 
+from mmar.models.checkpoint import load_model, save_model
 from mmar.utils import atomic_write, stable_hash, write_json
 
 log = logging.getLogger(__name__)
-CACHE_VERSION = 3  # bump when a stage's training changes in a way its config does not show
+CACHE_VERSION = 4  # bump when a stage's training changes in a way its config does not show
 
 
 @dataclass(frozen=True)
@@ -57,11 +59,15 @@ class StageEntry:
         path = self.path / "info.json"
         return json.loads(path.read_text()) if path.is_file() else {}
 
-    def save(self, product: Mapping[str, Any], info: Mapping[str, Any]) -> None:
-        """Store the stage's product atomically: a crash never leaves a half-written model.pt."""
+    def save(self, model: nn.Module, info: Mapping[str, Any]) -> None:
+        """Store the stage's network atomically: a crash never leaves a half-written model.pt."""
         write_json(self.path / "info.json", dict(info))
         with atomic_write(self.model_file) as tmp:
-            torch.save(dict(product), tmp)
+            save_model(model, tmp)
+
+    def load(self) -> nn.Module:
+        """The stage's trained network, frozen."""
+        return load_model(self.model_file)
 
 
 def stage_entry(

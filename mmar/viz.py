@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 from mmar.body.rotations import axis_angle_to_rotmat
 from mmar.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, Skeleton
 from mmar.data.amass import SequenceError, load_sequence
+from mmar.data.body_model import skeleton_from_model_file
 from mmar.utils import atomic_write
 
 BONES = tuple((PARENTS[j], j) for j in range(1, len(PARENTS)))
@@ -213,7 +214,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, help="SMPL-H model.npz (default: built-in skeleton)")
     args = parser.parse_args(argv)
     try:
-        skeleton = None if args.model is None else Skeleton.from_model_file(args.model)
+        skeleton = None if args.model is None else skeleton_from_model_file(args.model)
         print(visualize(args.npz, args.out, args.frames, skeleton))
     except (SequenceError, ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -7,10 +7,9 @@ import pytest
 import torch
 
 from mmar.config import compose
+from mmar.families import get_family
 from mmar.models import MANConfig, MotionAutoregressiveNetwork, MotionTokenizer, TokenizerConfig
 from mmar.models.refiner import MotionRefiner, RefinerConfig
-from mmar.pipeline import FAMILIES
-from mmar.stages.common import export_model
 from mmar.stages.refiner import RefinerStage
 from mmar.utils import plain
 from tests.conftest import TINY
@@ -34,7 +33,7 @@ def full() -> dict:
 def test_no_mrn_drops_the_refinement_stage(full):
     cfg = built("no_mrn")["cfg"]
     assert cfg["stages"] == ["tokenizer", "generator"] and "refiner" in full["cfg"]["stages"]
-    assert set(cfg["stages"]) < set(FAMILIES[cfg["family"]].stages)
+    assert set(cfg["stages"]) < set(get_family(cfg["family"]).stages)
 
 
 def test_no_sac_removes_the_per_scale_control_path(full):
@@ -95,16 +94,14 @@ def test_geodesic_loss_changes_the_refiner_rotation_term(tmp_path):
     terms = {}
     for ablation in ("none", "geodesic_loss"):
         model = built(ablation)
-        tokenizer, man = tmp_path / "tokenizer.pt", tmp_path / "generator.pt"
-        torch.save(export_model("tokenizer", model["tokenizer"]), tokenizer)
-        torch.save(export_model("generator", model["man"]), man)
-        cfg = model["cfg"]["refiner"]
         rest = [[0.0, 0.0, 0.0]] * 22
         stage = RefinerStage(
-            cfg["model"], cfg["loss"], cfg["optim"],
+            model["cfg"]["refiner"],
             {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": 20},
-            str(tokenizer), str(man), cfg["decoding"], cache_dir=str(tmp_path / "inputs"),
-        )  # fmt: skip
+            tokenizer=model["tokenizer"].eval().requires_grad_(False),
+            generator=model["man"].eval().requires_grad_(False),
+            cache_dir=str(tmp_path / "inputs"),
+        )
         torch.manual_seed(0)
         targets = torch.randn(1, 30, 22, 6)
         batch = {

@@ -186,6 +186,57 @@ def test_gorp_sim_from_the_cmu_clips_end_to_end(tmp_path, cmu_dir):
     assert all(math.isfinite(record["metrics"][m]) for m in ("mpjpe", "mpjve"))
 
 
+def test_the_stage_key_hashes_what_changes_the_weights_and_not_the_cadence(tmp_path):
+    """Logging and checkpoint cadence reuse a trained stage; a learning rate does not, nor does
+    the validation cadence (each validation draws from the global RNG the training also draws
+    from, mmar.stages.config.CADENCE)."""
+    first = run(compose("train", [*TINY, "stages=[tokenizer,generator]", *job_overrides(tmp_path)]))
+    cadence = [
+        "tokenizer.fit.log_every=1",
+        "tokenizer.fit.checkpoint_every_steps=3",
+        "progress=true",
+    ]
+    again = run(
+        compose(
+            "train", [*TINY, "stages=[tokenizer,generator]", *cadence, *job_overrides(tmp_path)]
+        )
+    )
+    assert again["stages"]["tokenizer"]["key"] == first["stages"]["tokenizer"]["key"]
+    assert again["stages"]["tokenizer"]["cached"]
+    other = run(compose("train", [*TINY, "stages=[tokenizer,generator]", "tokenizer.optim.lr=3e-3",
+                                  *job_overrides(tmp_path)]))  # fmt: skip
+    assert other["stages"]["tokenizer"]["key"] != first["stages"]["tokenizer"]["key"]
+    assert not other["stages"]["tokenizer"]["cached"]
+    validated = run(compose("train", [*TINY, "stages=[tokenizer,generator]", "tokenizer.fit.val_every=2",
+                                      *job_overrides(tmp_path)]))  # fmt: skip
+    assert not validated["stages"]["tokenizer"]["cached"]
+
+
+def test_a_config_holds_only_its_familys_sections():
+    from mmar.pipeline import check_config
+
+    with pytest.raises(ValueError, match=r"sections \['tokenizer'\], which are not sage's"):
+        check_config(compose("train", ["model=sage", "+tokenizer.model.width=64"]))
+    assert {"tokenizer", "generator", "refiner"}.isdisjoint(compose("train", ["model=sage"]))
+    assert not any(k.startswith("sage") for k in compose("train"))
+
+
+def test_a_job_without_the_predictors_stages_fails_before_training():
+    from mmar.pipeline import check_config
+
+    with pytest.raises(ValueError, match=r"needs the stages \['tokenizer', 'generator'\]"):
+        check_config(compose("train", ["stages=[tokenizer]"]))
+
+
+def test_a_typo_in_a_stage_section_fails_when_the_config_is_composed():
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match=r"tokenizer\.loss\.velocityy"):
+        compose("train", ["tokenizer.loss.velocityy=1"])
+    with pytest.raises(ConfigCompositionException, match=r"generator\.optim\.lr"):
+        compose("train", ["generator.optim.lr=fast"])
+
+
 def test_the_tokenizer_trains_in_float32_under_a_mixed_precision_trainer():
     """As released: trainer=gpu (16-mixed) runs MAN and MRN in fp16, the VQ-VAE in fp32, and a
     stage's cache key holds the precision it actually trains in."""

@@ -3,6 +3,7 @@ import time
 
 import torch
 
+from mmar.models.refiner import MotionRefiner, RefinerConfig
 from mmar.stage_cache import locked, stage_entry
 
 
@@ -21,12 +22,17 @@ def test_key_depends_on_config_data_and_upstream(tmp_path):
 
 
 def test_save_marks_done_and_keeps_info(tmp_path):
-    entry = stage_entry(tmp_path, "tokenizer", {}, "d", {})
+    entry = stage_entry(tmp_path, "refiner", {}, "d", {})
     assert not entry.done and entry.info == {}
-    entry.save({"kind": "tokenizer", "state_dict": {"w": torch.ones(2)}}, {"parameters": 2})
+    network = MotionRefiner(RefinerConfig(hidden=8, layers=1))
+    entry.save(network, {"parameters": 2})
     assert entry.done and entry.info == {"parameters": 2}
-    loaded = torch.load(entry.model_file, weights_only=True)
-    assert torch.equal(loaded["state_dict"]["w"], torch.ones(2))
+    loaded = entry.load()
+    assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())
+    for (name, theirs), ours in zip(
+        network.state_dict().items(), loaded.state_dict().values(), strict=True
+    ):
+        assert torch.equal(theirs, ours), name
 
 
 def test_second_job_waits_for_the_first(tmp_path):

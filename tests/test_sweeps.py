@@ -8,6 +8,7 @@ import itertools
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
 import mmar.config  # noqa: F401  (resolvers)
@@ -25,7 +26,14 @@ def sweep_jobs(name: str, *overrides: str) -> list:
     with initialize_config_dir(config_dir=str(SWEEPS), version_base="1.3"):
         base = [f"hydra.searchpath=[file://{CONF_DIR}]", *overrides]
         params = compose(name, base, return_hydra_config=True).hydra.sweeper.params
-        grid = [[f"{key}={v}" for v in str(values).split(",")] for key, values in params.items()]
+        # Hydra's own parser, as the basic sweeper reads them (ranges, quoted commas, choice())
+        parsed = OverridesParser.create().parse_overrides([f"{k}={v}" for k, v in params.items()])
+        grid = [
+            [f"{o.key_or_group}={v}" for v in o.sweep_string_iterator()]
+            if o.is_sweep_override()
+            else [f"{o.key_or_group}={o.get_value_element_as_str()}"]
+            for o in parsed
+        ]
         return [compose(name, [*base, *job]) for job in itertools.product(*grid)]
 
 

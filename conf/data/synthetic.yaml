@@ -16,9 +16,7 @@ model_file: null               # optional smplh/male/model.npz; null = built-in 
 betas: null
 fps: 60
 window: 20
-windows_per_sequence: 500      # an "epoch" = this many random windows per training sequence
 val_fraction: 0.1              # training sequences held out for validation (by name hash)
 val_on_test: false             # true = the release's behaviour: validate on the test split
-batch_size: 512
 num_workers: 0
 pin_memory: false

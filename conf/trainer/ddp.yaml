@@ -3,4 +3,3 @@ accelerator: gpu
 devices: -1
 strategy: ddp
 precision: 16-mixed
-num_workers_per_loader: null

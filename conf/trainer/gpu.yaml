@@ -4,4 +4,3 @@ accelerator: gpu
 devices: 1
 strategy: auto
 precision: 16-mixed
-num_workers_per_loader: null

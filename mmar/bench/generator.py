@@ -22,8 +22,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
+from mmar.models.motionmar import MotionMARPredictor
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
-from mmar.predictor import MotionMARPredictor
 
 DECODINGS = {"soft": {"mode": "soft", "tau": 2.75}, "argmax": {"mode": "argmax"}}
 PAPER = {"man_with_sac_params": 40.51e6, "tokenizer_params": 26.4e6, "gflops": 1.47}

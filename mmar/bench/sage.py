@@ -19,9 +19,9 @@ import torch
 
 from mmar.bench.generator import best_seconds, count, flops
 from mmar.models.refiner import MotionRefiner, RefinerConfig
-from mmar.models.sage import FullBodyDecoder, FullBodyDecoderConfig, SagePredictor
-from mmar.models.sage_diffusion import DenoiserConfig, LatentDenoiser
-from mmar.models.sage_vqvae import SageTokenizerConfig, SageTokenizers
+from mmar.models.sage.decoder import FullBodyDecoder, FullBodyDecoderConfig, SagePredictor
+from mmar.models.sage.diffusion import DenoiserConfig, LatentDenoiser
+from mmar.models.sage.vqvae import SageTokenizerConfig, SageTokenizers
 
 PAPER = {"params": 137.35e6, "gflops": 4.11, "fps": 13.81}
 

@@ -52,13 +52,13 @@ def _sync(device: str) -> None:
 
 def throughput(model: dict, batch: int, warmup: int, steps: int, device: str) -> dict:
     from mmar.body import Skeleton
-    from mmar.stages import TokenizerStage
+    from mmar.stages.tokenizer import TokenizerStage
 
     data = {
         "tracked_joints": [15, 20, 21], "rest_joints": Skeleton.smplh_male().rest_joints.tolist(),
         "fps": 60, "window": 20,
     }  # fmt: skip
-    stage = TokenizerStage(model, {}, {}, data).to(device).train()
+    stage = TokenizerStage({"model": model}, data).to(device).train()
     optimizer = stage.configure_optimizers()["optimizer"]
     windows = _random_batch(batch, device)
     seconds = []
@@ -66,7 +66,7 @@ def throughput(model: dict, batch: int, warmup: int, steps: int, device: str) ->
         _sync(device)
         start = time.perf_counter()
         terms, _ = stage.loss_terms(windows)
-        loss = sum(stage.loss_weights[k] * v for k, v in terms.items())
+        loss = stage.weighted(terms)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -4,14 +4,13 @@ Every protocol in this field (AvatarPoser, AGRoL, SAGE, MotionMAR) poses all seq
 fixed rest skeleton, the male SMPL-H model with zero betas (DESIGN.md §4), so ground truth is FK of
 that skeleton. The built-in rest joints below are ``J_regressor @ v_template`` of the SMPL male model
 (``../shared/reference/skeleton.md``; four public sources agree, and its pelvis equals SMPL-H male's
-to 4e-8 m). With the user's ``smplh/male/model.npz`` use :meth:`Skeleton.from_model_file` instead.
+to 4e-8 m). With the user's ``smplh/male/model.npz`` use :func:`mmar.data.body_model.skeleton_from_model_file` instead.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from types import MappingProxyType
 
 import torch
@@ -114,13 +113,6 @@ class Skeleton:
     def smplh_male(cls) -> Skeleton:
         """The protocol skeleton: SMPL(-H) male, zero betas (the built-in table)."""
         return cls(torch.tensor(SMPL_MALE_REST_JOINTS, dtype=torch.float64))
-
-    @classmethod
-    def from_model_file(cls, path: str | Path, betas: Tensor | None = None) -> Skeleton:
-        """Rest joints of a user's SMPL-H ``model.npz`` (see :mod:`mmar.body.model_file`)."""
-        from mmar.body.model_file import rest_joints_from_model_file
-
-        return cls(rest_joints_from_model_file(path, betas), source=f"model:{Path(path).name}")
 
     @property
     def parents(self) -> tuple[int, ...]:

@@ -42,7 +42,8 @@ from mmar.body.rotations import (
 from mmar.body.skeleton import Skeleton
 from mmar.data.amass import SequenceError
 from mmar.data.device import DEVICE_JOINTS, DeviceSequence, get_adapter, with_mask
-from mmar.data.features import TRACKER_DIM, MotionFeatures, compute_features, tracker_features
+from mmar.data.features import MotionFeatures, compute_features, tracker_features
+from mmar.layout import TRACKER_DIM
 
 OFFSET_MODES = ("train", "sequence", "fixed")
 FILL_MODES = ("interpolate", "hold")

@@ -49,7 +49,7 @@ import torch
 from torch import Tensor
 
 from mmar.data.amass import AmassSequence, SequenceError, load_sequence
-from mmar.data.features import TRACKER_DIM
+from mmar.layout import TRACKER_DIM
 from mmar.utils import NpzError, atomic_write, read_npz
 
 DEVICES = ("head", "left", "right")

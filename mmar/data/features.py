@@ -23,9 +23,7 @@ from torch import Tensor
 
 from mmar.body.rotations import axis_angle_to_rotmat, relative_rotation, rotmat_to_6d
 from mmar.body.skeleton import Skeleton
-
-TRACKER_DIM = 18
-HEAD = 15
+from mmar.layout import HEAD
 
 
 @dataclass

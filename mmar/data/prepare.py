@@ -25,6 +25,7 @@ import numpy as np
 
 from mmar.body.skeleton import Skeleton
 from mmar.data.amass import SequenceError, load_sequence
+from mmar.data.body_model import skeleton_from_model_file
 from mmar.data.features import MotionFeatures, compute_features
 from mmar.data.sources import ResolvedSource, resolve_source
 from mmar.data.store import MANIFEST, STORE_VERSION, MotionStore, write_split
@@ -46,7 +47,7 @@ class Task:
 def skeleton_for(data: Mapping[str, Any]) -> Skeleton:
     """The protocol skeleton, or the rest joints of ``data.model_file`` (with ``data.betas``)."""
     if data.get("model_file"):
-        return Skeleton.from_model_file(data["model_file"], data.get("betas"))
+        return skeleton_from_model_file(data["model_file"], data.get("betas"))
     return Skeleton.smplh_male()
 
 

@@ -21,7 +21,9 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from mmar.body import Skeleton
 from mmar.data.features import MotionFeatures
 from mmar.utils import atomic_write, write_json
 
@@ -162,3 +164,10 @@ class MotionStore:
     @property
     def tracked_joints(self) -> tuple[int, ...]:
         return tuple(self.manifest["tracked_joints"])
+
+    @property
+    def skeleton(self) -> Skeleton:
+        """The skeleton the store's ground truth was posed with (its manifest's rest joints)."""
+        record = self.manifest["skeleton"]
+        rest = torch.tensor(record["rest_joints"], dtype=torch.float64)
+        return Skeleton(rest, source=record.get("source", str(self.path)))

@@ -1,4 +1,5 @@
-"""The Evaluator (a predictor through the protocol, scored by the published metrics) and ``mmar evaluate``.
+"""The Evaluator: a predictor through the protocol, scored by the published metrics (the command
+``mmar evaluate`` is :mod:`mmar.evaluate`).
 
 Both bodies are posed by :func:`~mmar.eval.protocol.body_positions` from the stored head transform:
 the prediction from its 6D rotations, the ground truth from the stored 6D targets. A perfect
@@ -17,13 +18,11 @@ Ground-truth rotations, ``gt_rotations``:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import itertools
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -35,10 +34,9 @@ from mmar.body import NUM_JOINTS, Skeleton
 from mmar.body.rotations import rotmat_to_axis_angle, sixd_to_rotmat
 from mmar.data.store import MotionStore, StoreSplit
 from mmar.eval.metrics import DEFINITIONS, metric_collection
-from mmar.eval.protocol import PREDICT, PROTOCOLS, Predictor, posed_at_head, store_skeleton
+from mmar.eval.protocol import BATCH_WINDOWS, PREDICT, PROTOCOLS, Predictor, posed_at_head
 
 GT_ROTATIONS = ("raw", "targets")
-TRAINED = "trained"  # mmar evaluate --predictor trained: the config's own stages
 _FIELDS = ("targets", "trackers", "head", "aa")  # what scoring reads of a stored sequence
 
 
@@ -104,7 +102,7 @@ class Evaluator:
         refiner: Callable[[Tensor], Tensor] | None = None,
         protocol: str = "online",
         window: int = 20,
-        batch_windows: int = 1024,
+        batch_windows: int = BATCH_WINDOWS,
         fps: float = 60,
         gt_rotations: str = "raw",
         skeleton: Skeleton | None = None,
@@ -165,7 +163,7 @@ class Evaluator:
         skeleton = skeleton or self.skeleton
         if skeleton is None:
             raise ValueError(
-                "no skeleton to pose the bodies: pass skeleton=store_skeleton(store) to the Evaluator"
+                "no skeleton to pose the bodies: pass skeleton=store.skeleton to the Evaluator"
             )
         targets = _whole_sequence(batch["targets"], "targets", 3)
         head_position = _whole_sequence(batch["head"], "head", 3)[:, :3, 3]
@@ -192,7 +190,7 @@ class Evaluator:
 
     def _store_skeleton(self, split: StoreSplit) -> Skeleton:
         store = MotionStore.open(split.path.parent)
-        stored = store_skeleton(store)
+        stored = store.skeleton
         if self.skeleton is not None and self.skeleton.fingerprint() != stored.fingerprint():
             raise ValueError(
                 f"the Evaluator's skeleton ({self.skeleton.source}) is not the one {store.path} was "
@@ -234,89 +232,3 @@ class Evaluator:
         return EvalResult(
             {name: totals[name] for name in DEFINITIONS}, table, seconds, int(table["frames"].sum())
         )
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
-
-
-def _parser() -> argparse.ArgumentParser:
-    from mmar.eval.baselines import PREDICTORS
-    from mmar.results import RUNS_DIR
-
-    parser = argparse.ArgumentParser(
-        prog="mmar evaluate",
-        description="Evaluate a predictor on a prepared protocol and write a results record.",
-    )
-    parser.add_argument(
-        "overrides",
-        nargs="*",
-        help="Hydra overrides, e.g. data=amass_s1 data.amass_root=/data/AMASS",
-    )
-    parser.add_argument(
-        "--predictor",
-        choices=[*PREDICTORS, TRAINED],
-        default="mean_pose",
-        help=f"a baseline, or {TRAINED!r}: the config's trained stages (weights=official: the "
-        "imported release), never training any",
-    )
-    parser.add_argument("--protocol", choices=PROTOCOLS, default="online")
-    parser.add_argument("--gt-rotations", choices=GT_ROTATIONS, default="raw")
-    parser.add_argument("--split", default="test")
-    parser.add_argument("--max-sequences", type=_positive, default=None)
-    parser.add_argument("--batch-windows", type=_positive, default=1024)
-    parser.add_argument("--out", type=Path, default=RUNS_DIR, help="folder for the record")
-    parser.add_argument("--no-progress", action="store_true")
-    return parser
-
-
-def cli(argv: list[str]) -> int:
-    """``mmar evaluate [hydra overrides] [--predictor mean_pose|ground_truth|trained] ...``."""
-    from mmar.config import compose
-    from mmar.data.prepare import prepare
-    from mmar.eval.baselines import build_predictor
-    from mmar.results import new_record, write_record
-    from mmar.utils import plain
-
-    args = _parser().parse_intermixed_args(argv)
-    cfg = compose("train", args.overrides)
-    store = prepare(
-        cfg.data, cfg.paths.cache_dir, cfg.prepare.workers, progress=not args.no_progress
-    )
-    if args.predictor == TRAINED:
-        from mmar.pipeline import trained_predictor
-
-        predictor, refiner = trained_predictor(cfg, store)
-        trained = {
-            "meta": plain(cfg.meta),
-            "seed": int(cfg.seed),
-            "decoding": plain(cfg.generator.decoding),
-        }
-    else:
-        predictor, refiner, trained = build_predictor(args.predictor, store), None, {}
-    evaluator = Evaluator(
-        predictor, refiner, protocol=args.protocol, window=cfg.data.window,
-        batch_windows=args.batch_windows, fps=cfg.data.fps, gt_rotations=args.gt_rotations,
-    )  # fmt: skip
-    result = evaluator.evaluate(store.split(args.split), args.max_sequences, not args.no_progress)
-    m = store.manifest
-    record = new_record(
-        "evaluate", label=f"{args.predictor}-{m['name']}-{args.protocol}",
-        predictor=args.predictor, protocol=args.protocol, gt_rotations=args.gt_rotations,
-        split=args.split, window=evaluator.window, frames=result.frames,
-        data={"name": m["name"], "protocol": m["protocol"], "variant": m["variant"],
-              "counts": m["counts"], "store": str(store.path)},
-        metrics=result.metrics, per_sequence=result.per_sequence.to_dict("records"),
-        seconds=result.seconds, **trained,
-    )  # fmt: skip
-    path = write_record(record, args.out)
-    sequences = len(result.per_sequence)
-    print(f"{args.predictor}, {args.protocol}: {m['name']}/{args.split}, {sequences} sequences")
-    print(f"  {result.frames} frames in {result.seconds:.2f} s")
-    for name, value in result.metrics.items():
-        print(f"  {name:<11} {value:>12.4f}  {DEFINITIONS[name].unit}")
-    print(f"record: {path}")
-    return 0

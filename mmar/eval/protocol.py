@@ -25,11 +25,11 @@ from torch import Tensor
 
 from mmar.body import NUM_JOINTS, Skeleton
 from mmar.body.rotations import sixd_to_rotmat
-from mmar.data.features import HEAD
-from mmar.data.store import MotionStore
+from mmar.layout import HEAD
 
 Predictor = Callable[..., Tensor]
 PROTOCOLS = ("online", "offline")
+BATCH_WINDOWS = 1024  # windows per forward pass: memory, not results
 
 
 def _front_padded(x: Tensor, frames: int) -> Tensor:
@@ -108,7 +108,7 @@ def online_predict(
     predictor: Predictor,
     trackers: Tensor,
     window: int = 20,
-    batch_windows: int = 1024,
+    batch_windows: int = BATCH_WINDOWS,
     targets: Tensor | None = None,
 ) -> Tensor:
     """``trackers [T, J, 18] -> [T, 22, 6]``: the last frame of each online window's prediction."""
@@ -122,7 +122,7 @@ def offline_predict(
     predictor: Predictor,
     trackers: Tensor,
     window: int = 20,
-    batch_windows: int = 1024,
+    batch_windows: int = BATCH_WINDOWS,
     targets: Tensor | None = None,
 ) -> Tensor:
     """``trackers [T, J, 18] -> [T, 22, 6]``: each frame from the one offline window that keeps it."""
@@ -151,10 +151,3 @@ def posed_at_head(rotmats: Tensor, head_position: Tensor, skeleton: Skeleton) ->
     _, positions = skeleton.forward_kinematics(rotmats, rotmats.new_zeros(*rotmats.shape[:-3], 3))
     # Relative to the head first: its own offset is then exactly 0 and it lands exactly on target.
     return positions - positions[..., HEAD : HEAD + 1, :] + head_position.unsqueeze(-2)
-
-
-def store_skeleton(store: MotionStore) -> Skeleton:
-    """The skeleton a store's ground truth was posed with (its manifest's rest joints)."""
-    record = store.manifest["skeleton"]
-    rest = torch.tensor(record["rest_joints"], dtype=torch.float64)
-    return Skeleton(rest, source=record.get("source", str(store.path)))

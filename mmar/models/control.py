@@ -24,10 +24,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-TRACKER_DIM = 18
+from mmar.layout import TRACKER_DIM
+from mmar.models.quantizer import resample
+
 SAC_MODES = ("latent", "raw", "none")
 
 
@@ -60,13 +61,6 @@ class Control:
 
     tokens: Tensor | None
     cond: Tensor
-
-
-def resample(x: Tensor, length: int) -> Tensor:
-    """Linear resampling along time (align_corners=False: point sampling) of ``[B, T, D]``."""
-    if x.shape[1] == length:
-        return x
-    return F.interpolate(x.transpose(1, 2), size=length, mode="linear").transpose(1, 2)
 
 
 class TrackerEncoder(nn.Module):

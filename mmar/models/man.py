@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mmar.layout import TRACKER_DIM
 from mmar.models.control import Control, SACConfig, ScaleAwareControl
 
 MASK_MODES = ("block", "token")
@@ -41,16 +42,17 @@ START_TOKEN = "sac.start"  # the release's sos_token
 
 @dataclass
 class MANConfig:
-    """Defaults: the released preset (depth 8, width 512, 8 heads); ``appendix()``: the paper's."""
+    """Defaults: the released preset (depth 8, width 512, 8 heads); the paper's appendix size is
+    conf/model/motionmar_appendix.yaml."""
 
     depth: int = 8
     width: int = 512
     heads: int = 8
-    vocab_size: int = 1024
+    codebook_size: int = 1024
     code_dim: int = 64
     scales: tuple[int, ...] = (5, 10, 20)
     tracker_joints: int = 3
-    tracker_dim: int = 18  # values per tracker: 18, or 19 with a device validity mask
+    tracker_dim: int = TRACKER_DIM  # values per tracker: 18, or 19 with a device validity mask
     mlp_ratio: float = 4.0
     cond_dropout: float = 0.1
     adaln_gamma: float = 1e-3  # the release's `alng`: gate rows start near zero (AdaLN-zero)
@@ -76,13 +78,12 @@ class MANConfig:
                 f"MANConfig: scales {self.scales} leave nothing to predict from coarser scales; "
                 "a single scale needs mask='token'"
             )
-        if self.drop_path is None:
-            self.drop_path = 0.1 * self.depth / 24
 
-    @classmethod
-    def appendix(cls, **overrides) -> MANConfig:
-        """The paper's appendix: width 1024, 16 heads (8 or 16 layers)."""
-        return cls(**{"width": 1024, "heads": 16, **overrides})
+    @property
+    def drop_path_rate(self) -> float:
+        """The deepest block's drop-path rate (the config keeps None as written: derived values
+        are properties, so a config overridden field by field never carries a stale one)."""
+        return 0.1 * self.depth / 24 if self.drop_path is None else self.drop_path
 
     @property
     def length(self) -> int:
@@ -95,7 +96,7 @@ class MANConfig:
 
     @property
     def out_dim(self) -> int:
-        return self.code_dim if self.continuous else self.vocab_size
+        return self.code_dim if self.continuous else self.codebook_size
 
 
 @dataclass
@@ -208,7 +209,7 @@ class MotionAutoregressiveNetwork(nn.Module):
         self.input_proj = nn.Linear(c.code_dim, c.width)
         self.pos_embed = nn.Parameter(torch.zeros(c.length, c.width))
         self.level_embed = nn.Embedding(len(c.scales), c.width)
-        rates = [c.drop_path * i / max(c.depth - 1, 1) for i in range(c.depth)]  # linear rise
+        rates = [c.drop_path_rate * i / max(c.depth - 1, 1) for i in range(c.depth)]  # linear rise
         self.blocks = nn.ModuleList(Block(c.width, c.heads, c.mlp_ratio, p) for p in rates)
         self.head_norm = HeadNorm(c.width)
         self.head = nn.Linear(c.width, c.out_dim)

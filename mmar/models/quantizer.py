@@ -80,7 +80,23 @@ class QuantizerOutput:
     stats: dict[str, Tensor]  # "usage/<t_k>", "usage_ema/<t_k>", "perplexity/<t_k>" (VQ only)
 
 
-def resample(x: Tensor, size: int, mode: str) -> Tensor:
+@torch.no_grad()
+def restart_codes(codebook: nn.Embedding, unused_steps: Tensor, after: int, pool: Tensor) -> Tensor:
+    """Move the codes unused for ``after`` steps onto random rows of ``pool [N, C]``; the number
+    moved. Under DDP rank 0's codebook and counters then go to every rank, so all ranks keep one
+    codebook whatever rows each drew."""
+    dead = (unused_steps >= after).nonzero().squeeze(1)
+    if dead.numel():
+        pick = torch.randint(len(pool), (dead.numel(),), device=pool.device)
+        codebook.weight[dead] = pool[pick].to(codebook.weight.dtype)
+        unused_steps[dead] = 0
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.broadcast(codebook.weight.data, 0)
+        torch.distributed.broadcast(unused_steps, 0)
+    return torch.tensor(float(dead.numel()), device=pool.device)
+
+
+def resample(x: Tensor, size: int, mode: str = "linear") -> Tensor:
     """``[B, L, C] -> [B, size, C]`` along time; a length already equal to ``size`` is untouched."""
     if x.shape[1] == size:
         return x
@@ -259,18 +275,9 @@ class MultiScaleQuantizer(nn.Module):
         return stats
 
     def _restart_dead(self, pool: Tensor) -> Tensor:
-        """Re-initialise codes unused for ``restart_after`` steps from random rows of ``pool``.
-
-        The pool is what was matched this step (the residuals at every scale), so a restarted code
-        sits where the data is. Rows are drawn from the local batch: under DDP each rank draws its
-        own, so enable this only in single-process training or with synchronised seeds.
-        """
-        dead = (self.unused_steps >= self.config.restart_after).nonzero().squeeze(1)
-        if dead.numel():
-            pick = torch.randint(len(pool), (dead.numel(),), device=pool.device)
-            self.codebook.weight[dead] = pool[pick].to(self.codebook.weight.dtype)
-            self.unused_steps[dead] = 0
-        return torch.tensor(float(dead.numel()), device=pool.device)
+        """Re-initialise codes unused for ``restart_after`` steps from rows of ``pool``, what was
+        matched this step (the residuals at every scale): a restarted code sits where the data is."""
+        return restart_codes(self.codebook, self.unused_steps, self.config.restart_after, pool)
 
     # --- step-by-step API for the generator (MAN) -------------------------------------------
 

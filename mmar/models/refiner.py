@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-ROT6D = 6
+from mmar.layout import ROT6D
+
 OUTPUT_GAIN = 0.01  # xavier gain of the output Linear: the correction starts small
 
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from types import MappingProxyType
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -43,8 +44,9 @@ from torch import Tensor, nn
 
 from mmar.body import GROUPS, PARENTS
 from mmar.body.rotations import identity_6d
+from mmar.layout import ROT6D
 from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig, QuantizerOutput
-from mmar.models.tokenizer import ROT6D, MotionTokenizer, TokenizerConfig, TokenizerOutput
+from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig, TokenizerOutput
 
 
 def chain_to_root(joint: int) -> tuple[int, ...]:
@@ -164,7 +166,7 @@ class SpatialTokenizerConfig(TokenizerConfig):
 
     scales: tuple[int, ...] = (20, 20, 20, 20)
     hierarchy: str = "spatial"
-    levels: tuple = DEFAULT_LEVELS  # resolved to joint tuples, coarse to fine
+    levels: Any = DEFAULT_LEVELS  # resolved to joint tuples, coarse to fine
 
     def __post_init__(self) -> None:
         if self.hierarchy != "spatial":
@@ -180,7 +182,7 @@ class SpatialTokenizerConfig(TokenizerConfig):
                 f"{self.window} frames need scales {list(expected)}, got {list(self.scales)}"
             )
         # The network fields are checked as those of a one-scale temporal tokenizer.
-        temporal = {"scales": (self.window,), "hierarchy": "temporal"}
+        temporal = {"scales": (self.window,), "hierarchy": "temporal", "levels": None}
         TokenizerConfig(**{**field_values(self, TokenizerConfig), **temporal})
         self.quantizer_config()  # and the quantiser's, which refuses continuous=True
 

@@ -20,16 +20,15 @@ dec_layers=6``. ``continuous=True`` is the ``continuous_ae`` ablation (see the q
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from mmar.data.features import TRACKER_DIM
+from mmar.layout import ROT6D, TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
 from mmar.models.transformer import TransformerStack
-
-ROT6D = 6
 
 
 @dataclass
@@ -48,12 +47,17 @@ class TokenizerConfig(QuantizerConfig):
     ffn_ratio: int = 4
     decoder_trackers: bool = True
     hierarchy: str = "temporal"  # "spatial": mmar.models.spatial.SpatialTokenizerConfig
+    levels: Any = None  # the spatial hierarchy's body parts (group names or joint lists)
 
     def __post_init__(self) -> None:
         if self.hierarchy != "temporal":
             raise ValueError(
                 f"TokenizerConfig is the temporal hierarchy, got hierarchy={self.hierarchy!r}; "
                 "the spatial one is mmar.models.spatial.SpatialTokenizerConfig"
+            )
+        if self.levels is not None:
+            raise ValueError(
+                f"TokenizerConfig: levels are the spatial hierarchy's, got {self.levels}"
             )
         super().__post_init__()
         if self.scales[-1] != self.window:

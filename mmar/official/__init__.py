@@ -53,7 +53,7 @@ def official_entry(cache: Path, setting: str, stage: str) -> StageEntry:
 
 def convert_release(release: ReleaseFiles, setting: str) -> dict[str, torch.nn.Module]:
     """The three mmar modules of the release's files, every check passed."""
-    from mmar.predictor import check_compatible
+    from mmar.models.motionmar import check_compatible
 
     states, paths = release.states, release.paths
     heads = int(release.args.get("vqvae_heads", 4))
@@ -93,7 +93,6 @@ def _check_vae_copy(release: ReleaseFiles) -> None:
 
 def import_official(folder: str | Path, setting: str, cache: str | Path) -> dict[str, StageEntry]:
     """Convert the release's files of ``setting`` and write them as stage entries under ``cache``."""
-    from mmar.stages.common import export_model
     from mmar.utils import file_digest
 
     release = read_release(folder, setting)
@@ -107,7 +106,7 @@ def import_official(folder: str | Path, setting: str, cache: str | Path) -> dict
             "source": str(source.resolve()), "sha256": file_digest(source), "setting": setting,
             "release_epoch": release.epoch, "refiner_inference": release.refiner_inference,
         }  # fmt: skip
-        entry.save(export_model(stage, module), info)
+        entry.save(module, info)
         entries[stage] = entry
     return entries
 
@@ -144,13 +143,11 @@ def _check_config(entry: StageEntry, stage: str, cfg) -> None:
     """The imported network must be the one the config describes (sizes, scales, trackers, ...)."""
     from omegaconf import OmegaConf
 
-    from mmar.models import MANConfig
-    from mmar.models.refiner import RefinerConfig
-    from mmar.stages.tokenizer import tokenizer_classes
+    from mmar.models.checkpoint import model_classes
 
     model = OmegaConf.to_container(cfg[stage].model, resolve=True)
-    config_cls = {"tokenizer": tokenizer_classes(model.get("hierarchy", "temporal"))[0],
-                  "generator": MANConfig, "refiner": RefinerConfig}[stage]  # fmt: skip
+    kind = {"tokenizer": "tokenizer", "generator": "man", "refiner": "refiner"}[stage]
+    config_cls = model_classes(kind, model.get("hierarchy", "temporal"))[0]
     expected = json.loads(json.dumps(asdict(config_cls(**model))))  # tuples as lists
     imported = torch.load(entry.model_file, map_location="cpu", weights_only=True, mmap=True)
     differences = [

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mmar.data.features import TRACKER_DIM
+from mmar.layout import TRACKER_DIM
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.quantizer import phi_index
 from mmar.models.refiner import MotionRefiner, RefinerConfig
@@ -200,7 +200,7 @@ def generator_config(
     # What the weights do not show comes from the training command's args (its defaults if absent).
     try:
         return MANConfig(
-            depth=_layers(state, "blocks.", path), width=width, heads=heads, vocab_size=vocab,
+            depth=_layers(state, "blocks.", path), width=width, heads=heads, codebook_size=vocab,
             code_dim=code_dim, scales=scales, mlp_ratio=hidden / width,
             tracker_joints=tracker_joints(sparse, path, "cond_encoder.input_proj"),
             adaln_gamma=float(args.get("alng", 1e-3)), adaln_scale=float(args.get("aln", 0.5)),
@@ -233,7 +233,7 @@ def generator_rules(c: MANConfig) -> dict[str, Rule]:
         **_linear("cond_encoder.input_proj", "sac.encoder.embed", w, c.tracker_joints * TRACKER_DIM),
         "lvl_embed.weight": Rule("level_embed.weight", (len(c.scales), w)),
         **_linear("head_nm.ada_lin.1", "head_norm.ada.1", 2 * w, w),
-        **_linear("head", "head", c.vocab_size, w),
+        **_linear("head", "head", c.codebook_size, w),
     }  # fmt: skip
     for conv in (0, 2):
         rules[f"cond_encoder.body.{conv}.weight"] = Rule(f"sac.encoder.temporal.{conv}.weight",

@@ -21,7 +21,8 @@ the terms run in float32 even under mixed precision (third differences of positi
 fp16's resolution).
 
 :class:`BaseRefinerStage` is this training on any predictor's cached output; SAGE's refiner
-(:mod:`mmar.stages.sage_refiner`) is one.
+(:mod:`mmar.stages.sage.refiner`) is one. The upstream networks arrive frozen; the prediction is
+cached in the stage's entry (``cache_dir``, :mod:`mmar.stages.predicted_inputs`).
 
 Logged: ``train/loss``, ``val/loss`` and each term as ``{train,val}/loss/<term>``. Validation
 refines each whole validation sequence's cached online prediction and logs every published metric
@@ -30,10 +31,9 @@ refines each whole validation sequence's cached online prediction and logs every
 
 from __future__ import annotations
 
-from dataclasses import fields
-from pathlib import Path
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
-import lightning as L
 import torch
 from torch import Tensor
 from torchmetrics import MetricCollection
@@ -44,81 +44,97 @@ from mmar.body.rotations import sixd_to_rotmat
 from mmar.data.store import MotionStore
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import SequenceMetric, metric_collection
+from mmar.layout import HEAD, POSITION
+from mmar.models.man import MotionAutoregressiveNetwork
+from mmar.models.motionmar import Decoding, MotionMARPredictor
 from mmar.models.refiner import MotionRefiner, RefinerConfig
-from mmar.predictor import Decoding
-from mmar.stages.common import check_data, export_model, load_model, with_defaults
-from mmar.stages.refiner_data import (
-    MIN_FRAMES,
-    GeneratedInputs,
-    PredictedInputs,
-    RefinerDataModule,
-)
-from mmar.utils import plain
+from mmar.models.tokenizer import MotionTokenizer
+from mmar.stages.base import DatasetInfo, Stage
+from mmar.stages.config import AdamW, Fit, LossWeights, MultiStep
+from mmar.stages.predicted_inputs import PredictedInputs
+from mmar.stages.refiner_data import MIN_FRAMES, RefinerDataModule
 
-KIND = "refiner"
-LOSS_DEFAULTS = {
-    "rec": 0.14, "rotation": 0.14, "velocity": 48.0, "velocity3": 16.0, "local_joints": 0.14,
-    "hands": 0.1, "jitter": 0.24, "rotation_distance": "wrap", "velocity_distance": "smooth_l1",
-}  # fmt: skip
-OPTIM_DEFAULTS = {
-    "lr": 8.0e-5, "weight_decay": 1.0e-4, "betas": [0.9, 0.999], "milestones": [15], "gamma": 0.2,
-}  # fmt: skip
 ROTATION_DISTANCES = {"wrap": losses.wrapped_rotation, "geodesic": losses.geodesic_rotation}
 VELOCITY_DISTANCES = {"smooth_l1": losses.velocity, "l1": losses.velocity_l1}
 UNREFINED_METRICS = ("mpjpe", "mpjve", "jitter")
 FRAMES_NEEDED = {"velocity": 2, "velocity3": 4, "jitter": MIN_FRAMES}  # refined frames per term
 
 
-def _check_loss(config: dict) -> None:
-    for key, choices in (
-        ("rotation_distance", ROTATION_DISTANCES),
-        ("velocity_distance", VELOCITY_DISTANCES),
-    ):
-        if config[key] not in choices:
-            raise ValueError(
-                f"RefinerStage: loss.{key} must be one of {list(choices)}, got {config[key]!r}"
-            )
-    negative = {k: v for k, v in config.items() if not isinstance(v, str) and v < 0}
-    if negative:
-        raise ValueError(f"RefinerStage: loss weights must be >= 0, got {negative}")
+@dataclass
+class RefinerLoss(LossWeights):
+    """The release's S1 weights (S2/S3: conf/model/motionmar/paper_s2.yaml)."""
+
+    rec: float = 0.14
+    rotation: float = 0.14
+    velocity: float = 48.0
+    velocity3: float = 16.0
+    local_joints: float = 0.14
+    hands: float = 0.1
+    jitter: float = 0.24
+    rotation_distance: str = "wrap"  # wrap: MotionMAR's axis-angle wrap L1; geodesic: SO(3) angle
+    velocity_distance: str = "smooth_l1"
+
+    OPTIONS = ("rotation_distance", "velocity_distance")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for key, choices in (
+            ("rotation_distance", ROTATION_DISTANCES),
+            ("velocity_distance", VELOCITY_DISTANCES),
+        ):
+            if getattr(self, key) not in choices:
+                raise ValueError(
+                    f"RefinerStage: loss.{key} must be one of {list(choices)}, "
+                    f"got {getattr(self, key)!r}"
+                )
 
 
-class BaseRefinerStage(L.LightningModule):
-    """The MRN's training without its inputs: a subclass saves its hyperparameters and sets
-    ``self.inputs``, the :class:`~mmar.stages.refiner_data.PredictedInputs` of its predictor."""
+def refiner_optim() -> AdamW:
+    return AdamW(lr=8.0e-5)  # the paper says 1e-4
+
+
+@dataclass
+class RefinerSection:
+    """``refiner:`` (the release's S1 setting)."""
+
+    _target_: str = "mmar.stages.refiner.RefinerStage"
+    model: RefinerConfig = field(default_factory=RefinerConfig)
+    loss: RefinerLoss = field(default_factory=RefinerLoss)
+    optim: AdamW = field(default_factory=refiner_optim)
+    schedule: MultiStep = field(default_factory=lambda: MultiStep(milestones=[15], gamma=0.2))
+    decoding: Any = field(default_factory=lambda: asdict(Decoding()))  # conf: ${eval.decoding}
+    clip_frames: int = 500
+    fit: Fit = field(
+        default_factory=lambda: Fit(epochs=200, batch_size=1, val_every=10, log_every=50)
+    )
+
+
+class BaseRefinerStage(Stage):
+    """The MRN's training without its inputs: a subclass sets ``self.inputs``, the
+    :class:`~mmar.stages.predicted_inputs.PredictedInputs` of its predictor."""
 
     inputs: PredictedInputs
 
-    def __init__(self, model: dict, loss: dict, optim: dict, data: dict, clip_frames: int):
-        super().__init__()
-        model, loss, optim, data = map(plain, (model, loss, optim, data))
-        name = type(self).__name__
-        skeleton = check_data(name, data)
-        self.loss_config = with_defaults(name, "loss", dict(loss), LOSS_DEFAULTS)
-        _check_loss(self.loss_config)
-        self.optim_config = with_defaults(name, "optim", dict(optim), OPTIM_DEFAULTS)
-        self.window = int(data["window"])
-        if clip_frames < self.window + MIN_FRAMES - 1:
+    def __init__(self, config: dict | None, dataset: DatasetInfo | dict):
+        super().__init__(config, dataset)
+        name = self.name()
+        self.loss_config = RefinerLoss(**self.config["loss"])
+        self.clip_frames = int(self.config["clip_frames"])
+        if self.clip_frames < self.window + MIN_FRAMES - 1:
             raise ValueError(
-                f"{name}: clip_frames={clip_frames} leaves fewer than {MIN_FRAMES} refined "
+                f"{name}: clip_frames={self.clip_frames} leaves fewer than {MIN_FRAMES} refined "
                 f"frames after the first {self.window}-frame window"
             )
-        unknown = set(model) - {f.name for f in fields(RefinerConfig)}
-        if unknown:
-            raise ValueError(f"{name}: unknown model (RefinerConfig) fields {sorted(unknown)}")
-
-        self.model = MotionRefiner(RefinerConfig(**{"num_joints": NUM_JOINTS, **model}))
-        self.clip_frames = clip_frames
-        self.tracked_joints = tuple(int(j) for j in data["tracked_joints"])
-        (self.head_row,) = losses.tracker_rows(self.tracked_joints, (losses.HEAD,))
-        self.skeleton = skeleton
-        # The predictions come from the cache: the Evaluator only poses and scores them.
-        self.evaluator = Evaluator(
-            None, window=self.window, fps=data["fps"], skeleton=self.skeleton
+        self.model = MotionRefiner(
+            RefinerConfig(**{"num_joints": NUM_JOINTS, **self.config["model"]})
         )
-        self.val_metrics = metric_collection(fps=data["fps"], prefix="val/")
+        (self.head_row,) = losses.tracker_rows(self.tracked_joints, (HEAD,))
+        # The predictions come from the cache: the Evaluator only poses and scores them.
+        fps = self.dataset.fps
+        self.evaluator = Evaluator(None, window=self.window, fps=fps, skeleton=self.skeleton)
+        self.val_metrics = metric_collection(fps=fps, prefix="val/")
         self.unrefined_metrics = MetricCollection(
-            {name: SequenceMetric(name, fps=data["fps"]) for name in UNREFINED_METRICS},
+            {name: SequenceMetric(name, fps=fps) for name in UNREFINED_METRICS},
             prefix="val/unrefined/",
             compute_groups=False,
         )
@@ -143,7 +159,8 @@ class BaseRefinerStage(L.LightningModule):
         stride-1/3 velocities need 2/4, the jitter 4) leaves that term out.
         """
         short = {term for term, needed in FRAMES_NEEDED.items() if refined.shape[1] < needed}
-        w = {key: 0 if key in short else value for key, value in self.loss_config.items()}
+        c = self.loss_config
+        w = {k: 0 if k in short else v for k, v in c.weights().items()}
         targets = batch["targets"].float()
         with torch.autocast(refined.device.type, enabled=False):
             refined = refined.float()
@@ -151,8 +168,8 @@ class BaseRefinerStage(L.LightningModule):
             if w["rec"]:
                 terms["rec"] = losses.smooth_l1(refined, targets)
             if w["rotation"]:
-                terms["rotation"] = ROTATION_DISTANCES[w["rotation_distance"]](refined, targets)
-            velocity = VELOCITY_DISTANCES[w["velocity_distance"]]
+                terms["rotation"] = ROTATION_DISTANCES[c.rotation_distance](refined, targets)
+            velocity = VELOCITY_DISTANCES[c.velocity_distance]
             for name, stride in (("velocity", 1), ("velocity3", 3)):
                 if w[name]:
                     terms[name] = velocity(refined, targets, stride)
@@ -162,7 +179,7 @@ class BaseRefinerStage(L.LightningModule):
             if w["local_joints"]:
                 terms["local_joints"] = losses.joint_distance(positions, gt_positions)
             if w["hands"]:
-                head = batch["trackers"][..., self.head_row, losses.POSITION].float()
+                head = batch["trackers"][..., self.head_row, POSITION].float()
                 terms["hands"] = losses.head_aligned_joints(positions, gt_positions, head)
             if w["jitter"]:
                 terms["jitter"] = losses.jitter(positions)
@@ -172,27 +189,13 @@ class BaseRefinerStage(L.LightningModule):
         """The refined motion and its weighted loss, every term logged under ``split/``."""
         refined = self.model(batch["pred6d"])
         terms = self.loss_terms(refined, batch)
-        total = sum(self.loss_config[name] * term for name, term in terms.items())
-        size = len(refined)
-        self.log(f"{split}/loss", total, batch_size=size, prog_bar=True)
+        total = sum(getattr(self.loss_config, name) * term for name, term in terms.items())
         # under loss/: the jitter term would otherwise collide with the Jitter metric
-        self.log_dict({f"{split}/loss/{k}": v for k, v in terms.items()}, batch_size=size)
+        self.log_terms(split, total, terms, len(refined))
         return refined, total
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         return self._loss("train", batch)[1]
-
-    def configure_optimizers(self):
-        o = self.optim_config
-        optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=o["lr"], weight_decay=o["weight_decay"],
-            betas=tuple(o["betas"]),
-        )  # fmt: skip
-        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, o["milestones"], o["gamma"])
-        return {
-            "optimizer": optimizer,
-            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"},
-        }
 
     # --- validation: whole sequences, their cached online prediction --------------------------
 
@@ -201,48 +204,24 @@ class BaseRefinerStage(L.LightningModule):
         self.evaluator.update(self.val_metrics, batch, pred6d=refined)
         self.evaluator.update(self.unrefined_metrics, batch, pred6d=batch["pred6d"])
 
-    def on_validation_epoch_end(self) -> None:
-        for metrics in (self.val_metrics, self.unrefined_metrics):
-            self.log_dict({k: v.float() for k, v in metrics.compute().items()})
-            metrics.reset()
-
-    # --- the stage's product -----------------------------------------------------------------
-
-    def export(self) -> dict:
-        """What the pipeline saves as the stage's ``model.pt``."""
-        return export_model(KIND, self.model)
-
 
 class RefinerStage(BaseRefinerStage):
     """The MRN on the frozen MotionMAR predictor (tokenizer + MAN, ``decoding``)."""
 
+    Config = RefinerSection
+
     def __init__(
         self,
-        model: dict,
-        loss: dict,
-        optim: dict,
-        data: dict,
-        tokenizer_path: str,
-        generator_path: str,
-        decoding: dict,
-        clip_frames: int = 500,
+        config: dict | None,
+        dataset: DatasetInfo | dict,
+        tokenizer: MotionTokenizer,
+        generator: MotionAutoregressiveNetwork,
         cache_dir: str | None = None,
     ):
-        model, loss, optim, data, decoding = map(plain, (model, loss, optim, data, decoding))
-        super().__init__(model, loss, optim, data, clip_frames)
-        self.save_hyperparameters({
-            "model": model, "loss": loss, "optim": optim, "data": data, "decoding": decoding,
-            "tokenizer_path": str(tokenizer_path), "generator_path": str(generator_path),
-            "clip_frames": clip_frames, "cache_dir": None if cache_dir is None else str(cache_dir),
-        })  # fmt: skip
-        self.inputs = GeneratedInputs(
-            tokenizer_path, generator_path, Decoding.of(decoding), self.window, cache_dir
-        )
-
-
-def load_refiner(path: str | Path) -> MotionRefiner:
-    """The frozen MRN (eval mode, no gradients) of a ``model.pt`` written from :meth:`export`.
-
-    It is the Evaluator's ``refiner`` as it is: ``refiner(pred6d [1, T, 22, 6]) -> [1, T, 22, 6]``.
-    """
-    return load_model(path, KIND, RefinerConfig, MotionRefiner)
+        super().__init__(config, dataset)
+        self.check_sizes(tokenizer.config, "the tokenizer's config")
+        decoding = Decoding(**self.config["decoding"])
+        self.inputs = PredictedInputs(
+            lambda: MotionMARPredictor(tokenizer, generator, decoding),
+            {"tokenizer": tokenizer, "man": generator}, decoding.as_dict(), self.window, cache_dir,
+        )  # fmt: skip

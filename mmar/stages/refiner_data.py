@@ -1,164 +1,25 @@
-"""The refiner stage's data: the frozen predictor's output, generated once and cached.
-
-:class:`PredictedInputs` runs a frozen predictor — :class:`GeneratedInputs`: MotionMAR's (tokenizer +
-MAN, the test decoding settings); :class:`~mmar.stages.sage_refiner.SageInputs`: SAGE's — over
-whole store sequences with the online protocol and caches each set of sequences as a small store
-split (``pred6d.npy`` [frames, 22, 6] float32, ``offsets.npy``, ``names.json``) in
-``<cache_dir>/<split>-<hash>/``. The hash covers everything the prediction depends on (the model
-files' contents, the decoding settings, the window, the store and the sequences), so a cache is
-reused exactly when it is still right; ``complete.json`` is written last and marks it finished.
+"""The refiner stage's data: clips of a frozen predictor's cached output with their ground truth.
 
 :class:`RefinerDataModule` (a :class:`~mmar.data.datamodule.MotionDataModule`, same validation
 split) trains on :class:`ClipDataset`: every epoch one random clip of ``clip_frames`` input frames
-per training sequence (the whole sequence if shorter), i.e. the cached predictions of its
-``clip_frames - window + 1`` unpadded windows with the matching ground truth. Validation batches
-are whole sequences with their cached online prediction (front-padded windows) as ``pred6d``.
+per training sequence (the whole sequence if shorter), i.e. the cached predictions
+(:class:`~mmar.stages.predicted_inputs.PredictedInputs`) of its ``clip_frames - window + 1``
+unpadded windows with the matching ground truth. Validation batches are whole sequences with their
+cached online prediction (front-padded windows) as ``pred6d``.
 """
 
 from __future__ import annotations
 
-import logging
-import time
-from abc import ABC, abstractmethod
-from collections.abc import Mapping
-from functools import cached_property
-from pathlib import Path
-
 import numpy as np
 import torch
-from torch import nn
 from torch.utils.data import Dataset
 
 from mmar.data.datamodule import MotionDataModule, SequenceDataset
-from mmar.data.store import MotionStore, StoreError, StoreSplit, write_split
-from mmar.eval.protocol import online_predict
-from mmar.paths import cache_dir as default_cache_dir
-from mmar.predictor import Decoding, MotionMARPredictor
-from mmar.stages.generator import load_predictor
-from mmar.utils import file_digest, stable_hash, write_json
+from mmar.data.store import MotionStore, StoreError, StoreSplit
+from mmar.stages.predicted_inputs import PredictedInputs
 
-log = logging.getLogger(__name__)
-
-CACHE_VERSION = 1  # bump on any change of what a cached prediction holds
-COMPLETE = "complete.json"
-GENERATE_BATCH_WINDOWS = 1024
 TRAIN_FIELDS = ("targets", "trackers", "positions")  # what the losses read
 MIN_FRAMES = 4  # refined frames a clip needs for every loss term (jitter: a third difference)
-
-
-class PredictedInputs(ABC):
-    """The online prediction of store sequences by a frozen predictor, generated once per set.
-
-    A subclass names the predictor: its ``model_files`` (their contents key the cache), its
-    :meth:`settings` (they key it too), how to load it (:meth:`predictor`) and the
-    :meth:`sizes` it takes.
-    """
-
-    def __init__(
-        self,
-        model_files: Mapping[str, str | Path],
-        window: int = 20,
-        cache_dir: str | Path | None = None,
-        batch_windows: int = GENERATE_BATCH_WINDOWS,
-    ) -> None:
-        self.model_files = {name: Path(path) for name, path in model_files.items()}
-        self.window, self.batch_windows = window, batch_windows
-        self.cache_dir = Path(cache_dir) if cache_dir else default_cache_dir() / "refiner-inputs"
-
-    @abstractmethod
-    def settings(self) -> dict:
-        """What the prediction depends on beyond the model files (decoding, sampling)."""
-
-    @abstractmethod
-    def predictor(self) -> nn.Module:
-        """The frozen predictor: ``trackers [N, W, J, D] -> [N, W, 22, 6]``."""
-
-    @abstractmethod
-    def sizes(self, predictor: nn.Module) -> tuple[int, int]:
-        """The number of trackers and the window the predictor takes."""
-
-    @cached_property
-    def _models(self) -> dict[str, str]:
-        return {name: file_digest(path) for name, path in self.model_files.items()}
-
-    def folder(self, store: MotionStore, split: str, sequences: np.ndarray) -> Path:
-        """Where the prediction of ``store``'s ``split`` sequences ``sequences`` is cached."""
-        stored = store.split(split)
-        key = {
-            "version": CACHE_VERSION, "models": self._models, "decoding": self.settings(),
-            "window": self.window, "store": stable_hash(store.manifest), "split": split,
-            "names": [stored.names[i] for i in sequences],
-            "frames": stored.lengths[sequences].tolist(),
-        }  # fmt: skip
-        return self.cache_dir / f"{split}-{stable_hash(key)}"
-
-    def get(
-        self,
-        store: MotionStore,
-        split: str,
-        sequences: np.ndarray,
-        device: str | torch.device | None = None,
-    ) -> StoreSplit:
-        """The cached prediction (sequence ``k`` of it is ``sequences[k]``), made on ``device``
-        (default CPU) first if it is not there yet."""
-        folder = self.folder(store, split, sequences)
-        if not (folder / COMPLETE).is_file():
-            self._generate(store.split(split), sequences, folder, torch.device(device or "cpu"))
-        return StoreSplit(folder)
-
-    def _generate(
-        self, split: StoreSplit, sequences: np.ndarray, folder: Path, device: torch.device
-    ) -> None:
-        started = time.perf_counter()
-        log.info("generating refiner inputs of %d sequences on %s", len(sequences), device)
-        predictor = self.predictor().to(device)
-        (trackers, window), tracked = self.sizes(predictor), split.fields["trackers"].shape[1]
-        if (trackers, window) != (tracked, self.window):
-            name, path = next(iter(self.model_files.items()))
-            raise ValueError(
-                f"the {name} {path} takes {trackers} trackers and {window}-frame windows; "
-                f"{split.path} has {tracked} trackers and the refiner stage window {self.window}"
-            )
-
-        def parts():
-            for i in sequences:
-                trackers = torch.from_numpy(np.array(split.sequence(i)["trackers"])).to(device)
-                with torch.inference_mode():
-                    pred = online_predict(predictor, trackers, self.window, self.batch_windows)
-                yield split.names[i], {"pred6d": pred.float().cpu().numpy()}
-
-        write_split(folder, parts(), total=int(split.lengths[sequences].sum()))
-        write_json(folder / COMPLETE, {"sequences": len(sequences), "source": str(split.path)})
-        log.info("refiner inputs in %s (%.1f s)", folder, time.perf_counter() - started)
-
-
-class GeneratedInputs(PredictedInputs):
-    """The MotionMAR predictor's inputs: the tokenizer and MAN of two model files, decoded with
-    the test decoding settings."""
-
-    def __init__(
-        self,
-        tokenizer_path: str | Path,
-        generator_path: str | Path,
-        decoding: Decoding,
-        window: int = 20,
-        cache_dir: str | Path | None = None,
-        batch_windows: int = GENERATE_BATCH_WINDOWS,
-    ) -> None:
-        files = {"tokenizer": tokenizer_path, "man": generator_path}
-        super().__init__(files, window, cache_dir, batch_windows)
-        self.tokenizer_path, self.generator_path = Path(tokenizer_path), Path(generator_path)
-        self.decoding = decoding
-
-    def settings(self) -> dict:
-        return self.decoding.as_dict()
-
-    def predictor(self) -> MotionMARPredictor:
-        return load_predictor(self.tokenizer_path, self.generator_path, self.decoding)
-
-    def sizes(self, predictor: MotionMARPredictor) -> tuple[int, int]:
-        config = predictor.tokenizer.config
-        return config.tracker_joints, config.window
 
 
 def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:

@@ -14,44 +14,47 @@ placed by FK of the prediction with its head on the head tracker.
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import asdict, dataclass, field
 
-import lightning as L
-import torch
 from torch import Tensor
 
 from mmar import losses
 from mmar.body import GROUPS
-from mmar.body.rotations import sixd_to_rotmat
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
-from mmar.models import MotionTokenizer, TokenizerConfig
-from mmar.models.spatial import SpatialTokenizer, SpatialTokenizerConfig
-from mmar.stages.common import check_data, export_model, load_model, with_defaults
-from mmar.utils import plain
+from mmar.layout import HEAD
+from mmar.models.checkpoint import model_classes
+from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
+from mmar.stages.base import DatasetInfo, Stage
+from mmar.stages.config import AdamW, Fit, LossWeights, MultiStep
 
-KIND = "tokenizer"
-LOSS_DEFAULTS = {
-    "rec": 1.0, "root_weight": 0.2, "velocity": 10.0, "local_joints": 5.0, "hands": 5.0, "vq": 0.25,
-    "levels": 1.0,
-}  # fmt: skip
-OPTIM_DEFAULTS = {
-    "lr": 1.0e-4, "weight_decay": 1.0e-4, "betas": [0.9, 0.99], "milestones": [30, 50], "gamma": 0.25,
-}  # fmt: skip
-TERMS = ("rec", "velocity", "local_joints", "hands", "vq")  # root_weight is inside rec
-# model.hierarchy -> the tokenizer's config and model classes
-HIERARCHIES = {
-    "temporal": (TokenizerConfig, MotionTokenizer),
-    "spatial": (SpatialTokenizerConfig, SpatialTokenizer),
-}
+SPATIAL_OWN = ("scales", "levels")  # the spatial hierarchy's defaults differ from the temporal's
 
 
-def tokenizer_classes(hierarchy: str) -> tuple[type[TokenizerConfig], type[MotionTokenizer]]:
-    if hierarchy not in HIERARCHIES:
-        raise ValueError(
-            f"tokenizer model.hierarchy must be one of {list(HIERARCHIES)}, got {hierarchy!r}"
-        )
-    return HIERARCHIES[hierarchy]
+@dataclass
+class TokenizerLoss(LossWeights):
+    rec: float = 1.0
+    root_weight: float = 0.2  # inside rec
+    velocity: float = 10.0
+    local_joints: float = 5.0
+    hands: float = 5.0
+    vq: float = 0.25
+    levels: float = 1.0  # the spatial hierarchy's per-level reconstructions
+
+    OPTIONS = ("root_weight", "levels")
+
+
+@dataclass
+class TokenizerSection:
+    """``tokenizer:`` (the release's S1 setting)."""
+
+    _target_: str = "mmar.stages.tokenizer.TokenizerStage"
+    model: TokenizerConfig = field(default_factory=TokenizerConfig)
+    loss: TokenizerLoss = field(default_factory=TokenizerLoss)
+    optim: AdamW = field(default_factory=lambda: AdamW(lr=1.0e-4, betas=(0.9, 0.99)))
+    schedule: MultiStep = field(default_factory=lambda: MultiStep(milestones=[30, 50], gamma=0.25))
+    # the release trains the VQ-VAE in float32 whatever the trainer
+    fit: Fit = field(default_factory=lambda: Fit(epochs=60, precision="32-true"))
 
 
 class Reconstruction:
@@ -67,37 +70,27 @@ class Reconstruction:
         return self.model(targets, trackers).recon
 
 
-class TokenizerStage(L.LightningModule):
-    def __init__(self, model: dict, loss: dict, optim: dict, data: dict):
-        super().__init__()
-        model, loss, optim, data = (dict(plain(x)) for x in (model, loss, optim, data))
-        skeleton = check_data("TokenizerStage", data)
-        self.loss_weights = with_defaults("TokenizerStage", "loss", loss, LOSS_DEFAULTS)
-        self.optim_config = with_defaults("TokenizerStage", "optim", optim, OPTIM_DEFAULTS)
-        if any(v < 0 for v in self.loss_weights.values()):
-            raise ValueError(f"TokenizerStage: loss weights must be >= 0, got {self.loss_weights}")
-        if not any(self.loss_weights[term] for term in TERMS):
-            raise ValueError(f"TokenizerStage: every loss term has weight 0: {self.loss_weights}")
-        self.save_hyperparameters({"model": model, "loss": loss, "optim": optim, "data": data})
+class TokenizerStage(Stage):
+    Config = TokenizerSection
 
-        self.tracked_joints = tuple(int(j) for j in data["tracked_joints"])
-        self.skeleton = skeleton
-        self.window = int(data["window"])
-        given = {"tracker_joints": len(self.tracked_joints), "window": self.window}
-        config_cls, model_cls = tokenizer_classes(model.get("hierarchy", "temporal"))
-        config = config_cls(**{**given, **model})
-        for key, value in given.items():
-            if getattr(config, key) != value:
-                raise ValueError(
-                    f"TokenizerStage: model.{key}={getattr(config, key)} but the data has {value}"
-                )
+    def __init__(self, config: dict | None, dataset: DatasetInfo | dict):
+        super().__init__(config, dataset)
+        model = self.config["model"]
+        self.loss_weights = TokenizerLoss(**self.config["loss"])
+        hierarchy = model["hierarchy"]
+        config_cls, model_cls = model_classes("tokenizer", hierarchy)
+        if hierarchy != "temporal":  # its own scales and levels unless given (not the temporal's)
+            given = (config or {}).get("model", {})
+            model = {k: v for k, v in model.items() if k in given or k not in SPATIAL_OWN}
+        tokenizer = config_cls(**model)
+        self.check_sizes(tokenizer)
         # a layout without the head or a wrist fails here rather than at the first step
-        losses.tracker_rows(self.tracked_joints, (losses.HEAD, *GROUPS["hands"]))
-        self.model = model_cls(config)
-        self.val_metrics = metric_collection(fps=data["fps"], prefix="val/")
+        losses.tracker_rows(self.tracked_joints, (HEAD, *GROUPS["hands"]))
+        self.model = model_cls(tokenizer)
+        self.val_metrics = metric_collection(fps=self.dataset.fps, prefix="val/")
         self.evaluator = Evaluator(
-            Reconstruction(self.model), protocol="offline", window=self.window, fps=data["fps"],
-            skeleton=self.skeleton,
+            Reconstruction(self.model), protocol="offline", window=self.window,
+            fps=self.dataset.fps, skeleton=self.skeleton,
         )  # fmt: skip
 
     # --- training ----------------------------------------------------------------------------
@@ -106,70 +99,26 @@ class TokenizerStage(L.LightningModule):
         """The unweighted terms with a non-zero weight, and the quantiser's statistics."""
         w = self.loss_weights
         out = self.model(batch["targets"], batch["trackers"])
-        terms = {}
-        if w["rec"]:
-            terms["rec"] = losses.rotation_reconstruction(
-                out.recon, batch["targets"], w["root_weight"]
-            )
-        if w["velocity"]:
-            terms["velocity"] = losses.velocity(out.recon, batch["targets"])
-        if w["local_joints"] or w["hands"]:
-            # FK chains 22 products: in half precision the wrists would be off by millimetres.
-            with torch.autocast(out.recon.device.type, enabled=False):
-                rotmats = sixd_to_rotmat(out.recon.float())
-                positions = losses.fk_positions(rotmats, self.skeleton)
-            if w["local_joints"]:
-                terms["local_joints"] = losses.local_joints(positions, batch["positions"])
-            if w["hands"]:
-                terms["hands"] = losses.hand_alignment(
-                    rotmats, batch["trackers"], self.skeleton, self.tracked_joints, positions
-                )
-        if w["vq"]:
+        terms = losses.body_terms(out.recon, batch, asdict(w), self.skeleton, self.tracked_joints)
+        if w.vq:
             terms["vq"] = out.vq_loss
-        if w["levels"] and out.level_loss is not None:
+        if w.levels and out.level_loss is not None:
             terms["levels"] = out.level_loss
         return terms, out.stats
 
+    def weighted(self, terms: dict[str, Tensor]) -> Tensor:
+        return sum(getattr(self.loss_weights, name) * term for name, term in terms.items())
+
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         terms, stats = self.loss_terms(batch)
-        total = sum(self.loss_weights[name] * term for name, term in terms.items())
+        total = self.weighted(terms)
         size = len(batch["targets"])
         self.log("train/loss", total, batch_size=size, prog_bar=True)
         self.log_dict({f"train/{k}": v for k, v in terms.items()}, batch_size=size)
         self.log_dict({f"train/{k}": v for k, v in stats.items()}, batch_size=size)
         return total
 
-    def configure_optimizers(self):
-        o = self.optim_config
-        optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=o["lr"], weight_decay=o["weight_decay"], betas=o["betas"]
-        )
-        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, o["milestones"], o["gamma"])
-        return {
-            "optimizer": optimizer,
-            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"},
-        }
-
     # --- validation: whole sequences ---------------------------------------------------------
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self.evaluator.update(self.val_metrics, batch)
-
-    def on_validation_epoch_end(self) -> None:
-        self.log_dict({k: v.float() for k, v in self.val_metrics.compute().items()})
-        self.val_metrics.reset()
-
-    # --- the stage's product -----------------------------------------------------------------
-
-    def export(self) -> dict:
-        """What the pipeline saves as the stage's ``model.pt``."""
-        return export_model(KIND, self.model)
-
-
-def load_tokenizer(path: str | Path) -> MotionTokenizer:
-    """The frozen tokenizer (eval mode, no gradients) of a ``model.pt`` written from :meth:`export`."""
-    # Memory-mapped, reading the config's hierarchy does not read the weights.
-    payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    config = payload.get("config") if isinstance(payload, dict) else None
-    hierarchy = config.get("hierarchy", "temporal") if isinstance(config, dict) else "temporal"
-    return load_model(path, KIND, *tokenizer_classes(hierarchy))

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from mmar.body import GROUPS, JOINT_NAMES, PARENTS, Skeleton
-from mmar.body.model_file import ModelFileError
 from mmar.body.rotations import axis_angle_to_rotmat
+from mmar.data.body_model import ModelFileError, skeleton_from_model_file
 
 
 def fk_by_homogeneous_transforms(
@@ -112,11 +112,11 @@ def test_model_file_rest_joints_and_fk(tmp_path):
     rng = np.random.default_rng(0)
     arrays = write_model(tmp_path / "model.npz", rng)
     betas = rng.normal(size=10)
-    skeleton = Skeleton.from_model_file(tmp_path / "model.npz", betas=torch.tensor(betas))
+    skeleton = skeleton_from_model_file(tmp_path / "model.npz", betas=torch.tensor(betas))
     vertices = arrays["v_template"] + arrays["shapedirs"][..., :10] @ betas
     expected = arrays["J_regressor"][:22] @ vertices
     np.testing.assert_allclose(skeleton.rest_joints.numpy(), expected, atol=1e-12)
-    zero = Skeleton.from_model_file(tmp_path / "model.npz")
+    zero = skeleton_from_model_file(tmp_path / "model.npz")
     np.testing.assert_allclose(
         zero.rest_joints.numpy(), arrays["J_regressor"][:22] @ arrays["v_template"]
     )
@@ -129,7 +129,7 @@ def test_model_file_matches_reference_model(reference_dir, tmp_path):
     """The reference SMPL-H-format model file agrees with the built-in table to ~1 cm (other model)."""
     ref = np.load(reference_dir / "feature_reference.npz", allow_pickle=False)
     (tmp_path / "model.npz").write_bytes(ref["model_npz_bytes"].tobytes())
-    skeleton = Skeleton.from_model_file(tmp_path / "model.npz")
+    skeleton = skeleton_from_model_file(tmp_path / "model.npz")
     assert skeleton.source == "model:model.npz"
     assert (skeleton.rest_joints - Skeleton.smplh_male().rest_joints).norm(dim=-1).max() < 0.05
 
@@ -156,5 +156,5 @@ def test_model_file_errors(tmp_path, content, message):
     else:
         path.write_bytes(content)
     with pytest.raises(ModelFileError, match=message) as err:
-        Skeleton.from_model_file(path)
+        skeleton_from_model_file(path)
     assert str(path) in str(err.value)

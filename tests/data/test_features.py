@@ -1,9 +1,9 @@
 import numpy as np
 import torch
 
-from mmar.body import Skeleton
 from mmar.body.rotations import identity_6d
 from mmar.data.amass import frame_stride
+from mmar.data.body_model import skeleton_from_model_file
 from mmar.data.features import compute_features
 
 
@@ -39,7 +39,7 @@ def test_s2_tracks_the_pelvis_first(skeleton):
 def test_matches_official_recipe(reference_dir, tmp_path):
     ref = np.load(reference_dir / "feature_reference.npz", allow_pickle=False)
     (tmp_path / "model.npz").write_bytes(ref["model_npz_bytes"].tobytes())
-    skeleton = Skeleton.from_model_file(tmp_path / "model.npz")
+    skeleton = skeleton_from_model_file(tmp_path / "model.npz")
     for case in ("case0", "case1"):
         stride = frame_stride(float(ref[f"{case}_mocap_framerate"]))
         poses = ref[f"{case}_poses"][::stride, :66].reshape(-1, 22, 3)

@@ -14,9 +14,10 @@ from mmar.body.rotations import identity_6d, rotmat_to_6d, sixd_to_rotmat
 from mmar.data.datamodule import MotionDataModule
 from mmar.data.prepare import prepare
 from mmar.eval.baselines import GroundTruthPredictor, MeanPosePredictor, build_predictor
-from mmar.eval.evaluate import Evaluator, cli
+from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import DEFINITIONS, ERROR_METRICS, metric_collection
-from mmar.eval.protocol import body_positions, store_skeleton
+from mmar.eval.protocol import body_positions
+from mmar.evaluate import cli
 from mmar.results import load_records
 from tests.data.helpers import write_motion
 
@@ -52,7 +53,7 @@ def mean_pose(store):
 
 
 def test_ground_truth_posed_from_the_head_is_the_stored_world(store):
-    test, skeleton = store.split("test"), store_skeleton(store)
+    test, skeleton = store.split("test"), store.skeleton
     for i in range(len(test)):
         seq = {k: torch.from_numpy(np.array(v)) for k, v in test.sequence(i).items()}
         posed = body_positions(seq["targets"], seq["head"][:, :3, 3], skeleton)
@@ -98,7 +99,7 @@ def test_mean_pose_errors_are_finite_and_clearly_positive(store, mean_pose):
 
 
 def test_test_step_path_gives_the_evaluate_numbers(store, mean_pose):
-    evaluator = Evaluator(mean_pose, skeleton=store_skeleton(store))
+    evaluator = Evaluator(mean_pose, skeleton=store.skeleton)
     metrics = metric_collection()
     for batch in MotionDataModule(store).test_dataloader():
         assert batch["targets"].shape[0] == 1
@@ -146,7 +147,7 @@ def test_bad_settings_are_named(store, mean_pose):
         Evaluator(mean_pose, gt_rotations="wrapped")
     with pytest.raises(ValueError, match="no skeleton"):
         Evaluator(mean_pose).update(metric_collection(), {}, None)
-    shifted = store_skeleton(store)
+    shifted = store.skeleton
     shifted = type(shifted)(shifted.rest_joints * 1.1, source="tall")
     with pytest.raises(ValueError, match="not the one"):
         Evaluator(mean_pose, skeleton=shifted).evaluate(store.split("test"))

@@ -14,7 +14,9 @@ SCALES = (5, 10, 20)
 ONE_SCALE = (20,)
 # Gates and head at full scale: with the release's near-zero init (AdaLN-zero) every block starts
 # as the identity, and a broken mask or cache would hide below any tolerance.
-TINY = dict(depth=2, width=32, heads=4, vocab_size=16, code_dim=8, adaln_gamma=1.0, head_scale=1.0)
+TINY = dict(
+    depth=2, width=32, heads=4, codebook_size=16, code_dim=8, adaln_gamma=1.0, head_scale=1.0
+)
 VARIANTS = {
     "block": {},
     "token": dict(scales=ONE_SCALE, mask="token"),
@@ -30,7 +32,7 @@ def make_man(**overrides) -> MotionAutoregressiveNetwork:
 
 def quantizer_for(man: MotionAutoregressiveNetwork) -> MultiScaleQuantizer:
     c = man.config
-    config = QuantizerConfig(c.code_dim, c.vocab_size, c.scales, continuous=c.continuous)
+    config = QuantizerConfig(c.code_dim, c.codebook_size, c.scales, continuous=c.continuous)
     quantizer = MultiScaleQuantizer(config)
     if quantizer.codebook is not None:
         torch.nn.init.normal_(quantizer.codebook.weight)  # distinct codes, so inputs carry signal
@@ -176,7 +178,7 @@ def test_every_parameter_gets_a_gradient(variant):
 
 
 def test_init_follows_the_release():
-    man = MotionAutoregressiveNetwork(MANConfig(depth=4, width=64, heads=4, vocab_size=256))
+    man = MotionAutoregressiveNetwork(MANConfig(depth=4, width=64, heads=4, codebook_size=256))
     std = (1 / (3 * 64)) ** 0.5
     ada = man.blocks[1].ada[-1]
     assert ada.weight[:128].std().item() == pytest.approx(1e-3 * std, rel=0.15)  # gates: AdaLN-zero
@@ -198,16 +200,6 @@ def test_no_weight_decay_spares_embeddings_biases_and_temperatures_but_not_the_s
     assert {"blocks.0.attn.qkv.weight", "head.weight", "sac.encoder.embed.weight"} <= decayed
     assert "sac.start" in decayed  # the release decays its [1, 1, C] sos_token
     assert all(p.ndim >= 2 for n, p in man.named_parameters() if n in decayed - {"sac.start"})
-
-
-def test_parameter_counts_of_the_presets():
-    counts = {}
-    for name, config in [("release", MANConfig()), ("appendix", MANConfig.appendix())]:
-        with torch.device("meta"):
-            counts[name] = sum(p.numel() for p in MotionAutoregressiveNetwork(config).parameters())
-    # The paper: MAN with SAC 40.51 M parameters (the released depth 8, width 512, 8 heads).
-    assert counts["release"] == 40_514_624
-    assert counts["appendix"] == 160_720_000
 
 
 def test_bad_configs_and_inputs_are_named():

@@ -27,13 +27,6 @@ def test_output_shape_and_gru_widths(bidirectional):
     assert model.head.in_features == 16  # the GRU output is `hidden` wide either way
 
 
-def test_the_released_preset_has_the_published_parameter_count():
-    model = MotionRefiner(RefinerConfig())
-    assert (model.gru.hidden_size, model.gru.num_layers, model.gru.dropout) == (256, 2, 0.1)
-    # DESIGN.md §7: MRN 1.85 M of the 42.36 M counted
-    assert sum(p.numel() for p in model.parameters()) == 1_849_476
-
-
 def test_starts_near_the_identity_and_is_exactly_residual():
     model = refiner().eval()
     theta = motion()

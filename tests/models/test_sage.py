@@ -10,13 +10,13 @@ import torch
 
 from mmar.body import GROUPS, NUM_JOINTS
 from mmar.models.refiner import MotionRefiner, RefinerConfig
-from mmar.models.sage import (
+from mmar.models.sage.decoder import (
     FullBodyDecoder,
     FullBodyDecoderConfig,
     SagePredictor,
     check_compatible,
 )
-from mmar.models.sage_diffusion import (
+from mmar.models.sage.diffusion import (
     DenoiserConfig,
     LatentDenoiser,
     add_noise,
@@ -25,7 +25,7 @@ from mmar.models.sage_diffusion import (
     ddim_timesteps,
     x0_loss,
 )
-from mmar.models.sage_vqvae import (
+from mmar.models.sage.vqvae import (
     PARTS,
     PartVQVAE,
     SageTokenizerConfig,
@@ -258,17 +258,19 @@ def test_the_predictor_is_reproducible_from_its_seed():
 
 def test_shared_noise_makes_the_predictor_a_deterministic_map_of_the_trackers():
     _, trackers = windows(2)
+    # float64: batch sizes reassociate sums differently, and 5 DDIM steps amplify that; in float32
+    # it reaches 1e-5 on some CPUs, in float64 it stays near 1e-13 on any
+    trackers = trackers.double()
     same = trackers[:1].expand(3, -1, -1, -1)  # one window three times in a batch
-    fresh, shared = predictor(), predictor()
+    fresh, shared = predictor().double(), predictor().double()
     shared.noise = "shared"
     with torch.no_grad():
         apart = fresh(same)
         sampling = (apart[0] - apart[1]).abs().max()  # each window its own noise
         assert sampling > 0.1
         together = shared(same)
-        # Equal up to float reassociation across batch sizes, which the 5 DDIM steps amplify
-        # (3e-5 measured): a thousandth of what separates two samples bounds it.
-        bound = dict(atol=1e-3 * float(sampling), rtol=0)
+        # equal up to float64 reassociation: a millionth of what separates two samples bounds it
+        bound = dict(atol=1e-6 * float(sampling), rtol=0)
         torch.testing.assert_close(together[0], together[2], **bound)
         torch.testing.assert_close(shared(same), together, atol=0, rtol=0)  # every call alike
         torch.testing.assert_close(shared(trackers[:1])[0], together[0], **bound)

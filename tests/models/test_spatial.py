@@ -13,7 +13,9 @@ import torch.nn.functional as F
 from mmar.body import GROUPS, PARENTS
 from mmar.config import compose
 from mmar.models import TokenizerConfig
+from mmar.models.checkpoint import load_model, model_classes, save_model
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
+from mmar.models.motionmar import MotionMARPredictor, check_compatible, shared_with
 from mmar.models.spatial import (
     SpatialQuantizerConfig,
     SpatialTokenizer,
@@ -21,10 +23,7 @@ from mmar.models.spatial import (
     resolve_levels,
 )
 from mmar.pipeline import run
-from mmar.predictor import MotionMARPredictor
-from mmar.stages import TokenizerStage, load_tokenizer
-from mmar.stages.generator import man_config
-from mmar.stages.tokenizer import tokenizer_classes
+from mmar.stages.tokenizer import TokenizerStage
 from mmar.utils import plain
 from tests.conftest import TINY as TINY_RUN
 from tests.conftest import TINY_TOKENIZER, job_overrides
@@ -50,7 +49,7 @@ def window(batch: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
 def spatial_man() -> MotionAutoregressiveNetwork:
     # Gates and head at full scale (as tests/models/test_man.py): a leak would not hide below 1e-3.
     config = MANConfig(
-        depth=2, width=32, heads=4, vocab_size=16, code_dim=8, scales=(SPAN,) * 4,
+        depth=2, width=32, heads=4, codebook_size=16, code_dim=8, scales=(SPAN,) * 4,
         adaln_gamma=1.0, head_scale=1.0,
     )  # fmt: skip
     return MotionAutoregressiveNetwork(config).eval()
@@ -97,7 +96,7 @@ def test_the_temporal_config_and_the_stage_point_at_the_right_hierarchy():
     with pytest.raises(ValueError, match="the spatial one is"):
         TokenizerConfig(hierarchy="spatial")
     with pytest.raises(ValueError, match="hierarchy must be one of"):
-        tokenizer_classes("joints")
+        model_classes("tokenizer", "joints")
     with pytest.raises(ValueError, match="K >= 2 equal"):
         SpatialQuantizerConfig(scales=(5, 10, 20))
 
@@ -173,14 +172,14 @@ def test_the_stage_builds_exports_and_reloads_the_spatial_tokenizer(tmp_path, sk
             "fps": 60, "window": 20}  # fmt: skip
     model = {**TINY_TOKENIZER, "hierarchy": "spatial", "levels": ["root", "torso", "limbs", "hands"],
              "scales": [20, 20, 20, 20]}  # fmt: skip
-    stage = TokenizerStage(model, {}, {}, data).eval()
+    stage = TokenizerStage({"model": model}, data).eval()
     assert isinstance(stage.model, SpatialTokenizer)
     batch = {"targets": torch.randn(2, 20, 22, 6), "trackers": torch.randn(2, 20, 3, 18),
              "positions": torch.randn(2, 20, 22, 3)}  # fmt: skip
     terms, _ = stage.loss_terms(batch)
     assert torch.equal(terms["levels"], stage.model(batch["targets"], batch["trackers"]).level_loss)
-    torch.save(stage.export(), tmp_path / "model.pt")
-    loaded = load_tokenizer(tmp_path / "model.pt")
+    save_model(stage.export(), tmp_path / "model.pt")
+    loaded = load_model(tmp_path / "model.pt", "tokenizer")
     assert isinstance(loaded, SpatialTokenizer) and asdict(loaded.config) == asdict(
         stage.model.config
     )
@@ -236,12 +235,15 @@ def test_the_ablation_gives_man_the_level_schedule():
     assert cfg.meta.ablation == "spatial" and cfg.tokenizer.model.hierarchy == "spatial"
     assert list(cfg.generator.model.scales) == [20, 20, 20, 20]
     tokenizer = SpatialTokenizerConfig(**plain(cfg.tokenizer.model))
-    assert man_config(plain(cfg.generator.model), tokenizer).scales == (20, 20, 20, 20)
+    man = MANConfig(**plain(cfg.generator.model))
+    check_compatible(tokenizer, man)
+    assert man.scales == (20, 20, 20, 20)
+    assert {name: getattr(man, name) for name in shared_with(tokenizer)} == shared_with(tokenizer)
 
 
 def test_the_spatial_pipeline_writes_a_record_with_finite_metrics(tmp_path):
     record = run(compose("train", [*TINY_RUN, "ablation=spatial", *job_overrides(tmp_path)]))
     assert record["status"] == "ok" and record["meta"]["ablation"] == "spatial"
     assert all(math.isfinite(v) for v in record["metrics"].values())
-    tokenizer = load_tokenizer(f"{record['stages']['tokenizer']['path']}/model.pt")
+    tokenizer = load_model(f"{record['stages']['tokenizer']['path']}/model.pt", "tokenizer")
     assert isinstance(tokenizer, SpatialTokenizer)

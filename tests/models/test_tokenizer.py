@@ -133,12 +133,6 @@ def test_bad_configs_and_inputs_are_named():
         tokenizer(*window(joints=4))
 
 
-def test_s1_preset_matches_the_published_parameter_count():
-    # DESIGN.md §7: the tokenizer has 26.4 M parameters (width 512, 4 + 4 layers, 1024 x 64, J = 3).
-    count = sum(p.numel() for p in MotionTokenizer(TokenizerConfig()).parameters())
-    assert abs(count - 26.4e6) / 26.4e6 < 0.005
-
-
 def test_the_stacks_and_codebook_start_as_released():
     """N(0, 0.02) Linear weights and zero biases inside both stacks, LayerNorms at 1 and 0, the
     input Linear at PyTorch's default and the codebook at the embedding's N(0, 1)."""

@@ -10,7 +10,7 @@ from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
 from tests.conftest import TINY_TOKENIZER
 
-MAN = dict(depth=1, width=32, heads=4, vocab_size=16, code_dim=8, cond_dropout=0.0)
+MAN = dict(depth=1, width=32, heads=4, codebook_size=16, code_dim=8, cond_dropout=0.0)
 
 
 def _batch(lost: bool) -> dict[str, torch.Tensor]:

@@ -247,7 +247,7 @@ def test_weights_that_were_not_imported(tmp_path):
 
 
 def test_mmar_evaluate_scores_the_imported_stages(tmp_path, imported, capsys):
-    from mmar.eval.evaluate import cli as evaluate
+    from mmar.evaluate import cli as evaluate
     from mmar.results import load_records
 
     overrides = official_overrides(tmp_path)

@@ -17,9 +17,9 @@ import pytest
 import torch
 
 from mmar.eval.protocol import online_predict
+from mmar.models.motionmar import MotionMARPredictor
 from mmar.official.convert import release_phi
 from mmar.official.files import read_release
-from mmar.predictor import MotionMARPredictor
 
 TOL = dict(rtol=0.0, atol=1e-5)  # the bound, absolute, on values of order 1
 SETTINGS = {  # expected.json's inference settings, as mmar decodings

@@ -10,21 +10,17 @@ from types import SimpleNamespace
 import lightning as L
 import pytest
 import torch
+from omegaconf.errors import ConfigKeyError
 
 from mmar.data.datamodule import MotionDataModule
 from mmar.data.prepare import prepare
 from mmar.eval.baselines import MeanPosePredictor
 from mmar.eval.evaluate import Evaluator
+from mmar.models.checkpoint import ModelFileError, load_model, save_model
 from mmar.models.man import MANConfig
-from mmar.predictor import MotionMARPredictor
-from mmar.stages.generator import (
-    GeneratorStage,
-    WarmupHoldDecay,
-    load_generator,
-    load_predictor,
-    scale_means,
-    weigh_scales,
-)
+from mmar.models.motionmar import MotionMARPredictor, shared_with
+from mmar.stages.config import WarmupHoldDecayFactor
+from mmar.stages.generator import GeneratorLoss, GeneratorStage, scale_means, weigh_scales
 from mmar.stages.tokenizer import TokenizerStage
 from tests.conftest import TINY_TOKENIZER
 from tests.stages.conftest import quiet_trainer
@@ -40,11 +36,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tokenizer_file(folder, data, variant: str = "block") -> str:
-    """An untrained tiny tokenizer's ``model.pt``, written through the tokenizer stage's export."""
-    stage = TokenizerStage({**TINY_TOKENIZER, **VARIANTS[variant][0]}, {}, {}, data)
-    path = folder / f"tokenizer-{variant}.pt"
-    torch.save(stage.export(), path)
-    return str(path)
+    """An untrained tiny tokenizer's ``model.pt``, written from the tokenizer stage's export."""
+    stage = TokenizerStage({"model": {**TINY_TOKENIZER, **VARIANTS[variant][0]}}, data)
+    return str(save_model(stage.export(), folder / f"tokenizer-{variant}.pt"))
 
 
 @pytest.fixture(scope="module")
@@ -53,12 +47,13 @@ def tokenizer_paths(tmp_path_factory, data):
     return {variant: tokenizer_file(folder, data, variant) for variant in VARIANTS}
 
 
-def make_stage(data, tokenizer_paths, variant="block", model=None, optim=None, **kwargs):
-    model = {**TINY_MAN, **VARIANTS[variant][1], **(model or {})}
-    return GeneratorStage(
-        model, kwargs.pop("loss", {}), optim or {}, data, DECODING, tokenizer_paths[variant],
-        **kwargs,
-    )  # fmt: skip
+def make_stage(data, tokenizer_paths, variant="block", model=None, **section) -> GeneratorStage:
+    """MAN on a fresh copy of the variant's frozen tokenizer (read from its file, as the pipeline
+    does), the fields it shares with the tokenizer given; ``section`` the config's other keys."""
+    tokenizer = load_model(tokenizer_paths[variant], "tokenizer")
+    model = {**shared_with(tokenizer.config), **TINY_MAN, **VARIANTS[variant][1], **(model or {})}
+    config = {"model": model, "decoding": DECODING, **section}
+    return GeneratorStage(config, data, tokenizer=tokenizer)
 
 
 def datamodule(store, **kwargs) -> MotionDataModule:
@@ -93,7 +88,7 @@ def test_every_man_parameter_learns_and_the_tokenizer_gets_no_gradient(
     stage = make_stage(data, tokenizer_paths, variant, model={"cond_dropout": 0.0})
     stage.train()
     assert not stage.tokenizer.training
-    loss, terms = stage.forward_windows(window_batch(store))
+    loss, terms = stage.loss_terms(window_batch(store))
     loss.backward()
     for name, p in stage.man.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
@@ -105,7 +100,7 @@ def test_every_man_parameter_learns_and_the_tokenizer_gets_no_gradient(
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_fit_updates_man_only_and_follows_the_schedule(variant, store, data, tokenizer_paths):
-    stage = make_stage(data, tokenizer_paths, variant, optim={"warmup_epochs": 1}, val_sequences=1)
+    stage = make_stage(data, tokenizer_paths, variant, schedule={"warmup_epochs": 1})
     frozen = {k: v.clone() for k, v in stage.tokenizer.state_dict().items()}
     before = {k: v.clone() for k, v in stage.man.state_dict().items()}
     probe = Probe()
@@ -120,7 +115,7 @@ def test_fit_updates_man_only_and_follows_the_schedule(variant, store, data, tok
     assert math.isfinite(metrics["train/loss"]) and math.isfinite(metrics["val/loss"])
     assert 0 <= metrics["val/mpjpe"] < 200 and metrics["val/jitter"] >= 0
     steps = int(run.estimated_stepping_batches)
-    schedule = WarmupHoldDecay(steps, steps // 2, 0.005, 0.05, 0.1)
+    schedule = WarmupHoldDecayFactor(steps, steps // 2, 0.005, 0.05, 0.1)
     assert probe.lrs == pytest.approx([2e-4 * schedule(i) for i in range(steps)])
 
 
@@ -139,12 +134,13 @@ def test_the_stage_weighs_the_per_scale_cross_entropy(
 ):
     """Logits uniform at scale 5 (CE = log V) and certain at the others (CE = 0)."""
     stage = make_stage(data, tokenizer_paths, loss={"scale_weighting": weighting}).eval()
+    assert stage.loss_config == GeneratorLoss(weighting)
     batch = window_batch(store)
     target = torch.cat(stage.tokenizer.encode(batch["targets"]), dim=1)
     logits = 50.0 * torch.nn.functional.one_hot(target, 16).float()
     logits[:, :5] = 0.0
     monkeypatch.setattr(stage.man, "forward", lambda trackers, inputs: logits)
-    loss, terms = stage.forward_windows(batch)
+    loss, terms = stage.loss_terms(batch)
     assert loss.item() == pytest.approx(expected * math.log(16), rel=1e-5)
     assert terms["ce/5"].item() == pytest.approx(math.log(16), rel=1e-5)
     assert terms["acc/10"].item() == terms["acc/20"].item() == 1.0
@@ -163,12 +159,14 @@ def test_target_tokens_are_extracted_in_float32_outside_autocast(store, data, to
     stage.tokenizer.encode = spy
     batch = window_batch(store)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        loss, _ = stage.forward_windows({k: v.bfloat16() for k, v in batch.items()})
+        loss, _ = stage.loss_terms({k: v.bfloat16() for k, v in batch.items()})
     assert seen == [(torch.float32, False)] and torch.isfinite(loss)
 
 
 def test_schedule_warms_up_holds_then_decays_linearly():
-    s = WarmupHoldDecay(total_steps=1001, warmup_steps=100, hold_fraction=0.1, final_factor=0.1)
+    s = WarmupHoldDecayFactor(
+        total_steps=1001, warmup_steps=100, warmup_start=0.005, hold_fraction=0.1, final_factor=0.1
+    )
     assert s(0) == pytest.approx(0.005) and s(50) == pytest.approx(0.5025)
     assert s(100) == s(150) == s(189) == 1.0  # hold: 10% of the 900 steps after warm-up
     assert s(1000) == pytest.approx(0.1)
@@ -184,41 +182,47 @@ def test_weight_decay_groups_cover_man_and_exempt_its_no_decay_parameters(data, 
     names = {id(p): n for n, p in stage.man.named_parameters()}
     decayed, exempt = ({names[id(p)] for p in g["params"]} for g in optimizer.param_groups)
     assert [g["weight_decay"] for g in optimizer.param_groups] == [0.05, 0.0]
-    assert optimizer.defaults["betas"] == (0.9, 0.95)
+    assert tuple(optimizer.defaults["betas"]) == (0.9, 0.95)
     assert exempt == stage.man.no_weight_decay() and decayed.isdisjoint(exempt)
     assert decayed | exempt == set(names.values())
     assert {"pos_embed", "level_embed.weight", "blocks.0.attn.q_bias"} <= exempt
     assert "blocks.0.attn.qkv.weight" in decayed
 
 
-def test_man_fields_come_from_the_tokenizer_and_a_mismatch_fails(data, tokenizer_paths):
+def test_man_fields_must_be_the_tokenizer_s_and_a_mismatch_fails(data, tokenizer_paths):
     stage = make_stage(data, tokenizer_paths)
-    assert (stage.man.config.vocab_size, stage.man.config.code_dim) == (16, 8)
-    with pytest.raises(ValueError, match="vocab_size=1024 but the tokenizer's codebook_size is 16"):
-        make_stage(data, tokenizer_paths, model={"vocab_size": 1024})
+    assert (stage.man.config.codebook_size, stage.man.config.code_dim) == (16, 8)
+    with pytest.raises(ValueError, match="codebook_size=1024 but the tokenizer's is 16"):
+        make_stage(data, tokenizer_paths, model={"codebook_size": 1024})
+    tokenizer = load_model(tokenizer_paths["block"], "tokenizer")
+    with pytest.raises(ValueError, match="codebook_size=1024 but the tokenizer's is 16"):
+        GeneratorStage({"model": TINY_MAN}, data, tokenizer=tokenizer)  # no silent defaulting
     with pytest.raises(ValueError, match="tracked joints"):
         make_stage({**data, "tracked_joints": [0, 15, 20, 21]}, tokenizer_paths)
-    with pytest.raises(ValueError, match="unknown model"):
+    with pytest.raises(ConfigKeyError, match=r"model\.layers"):
         make_stage(data, tokenizer_paths, model={"layers": 3})
 
 
 def test_export_and_load_round_trip(tmp_path, data, tokenizer_paths):
     stage = make_stage(data, tokenizer_paths).eval()
-    payload = stage.export()
-    assert payload["kind"] == "generator"
+    assert stage.export() is stage.man
+    save_model(stage.export(), tmp_path / "model.pt")
+    payload = torch.load(tmp_path / "model.pt", map_location="cpu", weights_only=True)
+    assert payload["kind"] == "man"
     assert not any(k.startswith("tokenizer") for k in payload["state_dict"])
     MANConfig(**payload["config"])  # plain fields only
-    torch.save(payload, tmp_path / "model.pt")
-    man = load_generator(tmp_path / "model.pt")
+    man = load_model(tmp_path / "model.pt", "man")
     assert not man.training and not any(p.requires_grad for p in man.parameters())
+    assert man.state_dict().keys() == stage.man.state_dict().keys()
     for key, value in stage.man.state_dict().items():
         assert torch.equal(man.state_dict()[key], value)
     trackers = torch.randn(3, 20, 3, 18)
-    predictor = load_predictor(tokenizer_paths["block"], tmp_path / "model.pt", DECODING)
+    tokenizer = load_model(tokenizer_paths["block"], "tokenizer")
+    predictor = MotionMARPredictor(tokenizer, man, DECODING)
     torch.testing.assert_close(predictor(trackers), stage.predictor(trackers))
     torch.save({"kind": "tokenizer", "config": {}, "state_dict": {}}, tmp_path / "t.pt")
-    with pytest.raises(ValueError, match="not a generator"):
-        load_generator(tmp_path / "t.pt")
+    with pytest.raises(ModelFileError, match="not a man model file"):
+        load_model(tmp_path / "t.pt", "man")
 
 
 @pytest.mark.parametrize("decoding", [{"mode": "argmax"}, {"mode": "soft", "tau": 2.75}])
@@ -244,22 +248,23 @@ def test_sampling_is_reproducible_with_a_seed(data, tokenizer_paths):
         return MotionMARPredictor(stage.tokenizer, stage.man, {"mode": "sample"}, seed)(trackers)
 
     assert torch.equal(sampled(3), sampled(3)) and not torch.equal(sampled(3), sampled(4))
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(TypeError, match="temp"):  # an unknown decoding key is named
         MotionMARPredictor(stage.tokenizer, stage.man, {"mode": "soft", "temp": 2.0})
 
 
 def test_checkpoints_leave_the_tokenizer_out_and_resume(tmp_path, store, data, tokenizer_paths):
-    stage = make_stage(data, tokenizer_paths, val_sequences=0)
+    stage = make_stage(data, tokenizer_paths)
     run = trainer(max_epochs=1, limit_val_batches=0)
     run.fit(stage, datamodule(store))
     run.save_checkpoint(tmp_path / "last.ckpt")
     checkpoint = torch.load(tmp_path / "last.ckpt", map_location="cpu", weights_only=True)
     assert not any(k.startswith("tokenizer.") for k in checkpoint["state_dict"])
-    restored = GeneratorStage.load_from_checkpoint(tmp_path / "last.ckpt")
+    tokenizer = load_model(tokenizer_paths["block"], "tokenizer")
+    restored = GeneratorStage.load_from_checkpoint(tmp_path / "last.ckpt", tokenizer=tokenizer)
     for key, value in stage.man.state_dict().items():
         assert torch.equal(restored.man.state_dict()[key], value)
     resumed = trainer(max_epochs=2, limit_val_batches=0)
-    resumed.fit(make_stage(data, tokenizer_paths, val_sequences=0), datamodule(store),
+    resumed.fit(make_stage(data, tokenizer_paths), datamodule(store),
                 ckpt_path=tmp_path / "last.ckpt")  # fmt: skip
     assert resumed.global_step == 2 * run.global_step
 
@@ -283,16 +288,16 @@ def test_a_short_run_on_the_synthetic_set_beats_the_mean_pose(tmp_path):
     data = {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": 20}
     dm = MotionDataModule(store, batch_size=16, windows_per_sequence=40, val_fraction=0)
     model = {"width": 64, "heads": 2, "enc_layers": 1, "dec_layers": 1, "code_dim": 16}
-    tokenizer = TokenizerStage(
-        {**model, "codebook_size": 64, "dropout": 0.0}, {}, {"lr": 3e-3}, data
-    )
+    tokenizer_model = {**model, "codebook_size": 64, "dropout": 0.0}
+    tokenizer = TokenizerStage({"model": tokenizer_model, "optim": {"lr": 3e-3}}, data)
     trainer(max_epochs=20, limit_val_batches=0).fit(tokenizer, dm)  # 300 steps
-    torch.save(tokenizer.export(), tmp_path / "tokenizer.pt")
-    optim = {"lr": 2e-3, "warmup_epochs": 1}
-    stage = GeneratorStage(
-        {"depth": 1, "width": 32, "heads": 4}, {}, optim, data, {"mode": "soft", "tau": 2.75},
-        str(tmp_path / "tokenizer.pt"), val_sequences=0,
-    )  # fmt: skip
+    frozen = load_model(save_model(tokenizer.export(), tmp_path / "tokenizer.pt"), "tokenizer")
+    config = {
+        "model": {**shared_with(frozen.config), "depth": 1, "width": 32, "heads": 4},
+        "optim": {"lr": 2e-3}, "schedule": {"warmup_epochs": 1},
+        "decoding": {"mode": "soft", "tau": 2.75},
+    }  # fmt: skip
+    stage = GeneratorStage(config, data, tokenizer=frozen)
     run = trainer(max_epochs=12, limit_val_batches=0)
     run.fit(stage, dm)  # 180 steps
     assert run.callback_metrics["train/loss"] < 0.5 * math.log(64)  # chance is log V

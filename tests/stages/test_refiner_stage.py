@@ -7,18 +7,23 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
+from omegaconf.errors import ConfigKeyError
+from torch import nn
 
 from mmar import losses
 from mmar.body.rotations import sixd_to_rotmat
 from mmar.config import compose
 from mmar.data.prepare import prepare
+from mmar.data.store import StoreError
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
-from mmar.eval.protocol import online_predict, store_skeleton
-from mmar.predictor import Decoding, MotionMARPredictor
-from mmar.stages.generator import GeneratorStage, load_predictor
-from mmar.stages.refiner import RefinerStage, load_refiner
-from mmar.stages.refiner_data import COMPLETE, ClipDataset, GeneratedInputs
+from mmar.eval.protocol import online_predict
+from mmar.models.checkpoint import ModelFileError, load_model, save_model
+from mmar.models.motionmar import MotionMARPredictor, shared_with
+from mmar.stages.generator import GeneratorStage
+from mmar.stages.predicted_inputs import COMPLETE
+from mmar.stages.refiner import RefinerStage
+from mmar.stages.refiner_data import ClipDataset
 from mmar.stages.tokenizer import TokenizerStage
 from tests.conftest import TINY_TOKENIZER
 from tests.data.helpers import write_motion
@@ -32,21 +37,29 @@ WINDOW = 20
 
 
 @pytest.fixture(scope="module")
-def upstream(tmp_path_factory, data) -> tuple[str, str]:
-    """Untrained tiny tokenizer and MAN model files, written through their stages' export."""
+def upstream(tmp_path_factory, data) -> dict[str, nn.Module]:
+    """Untrained tiny tokenizer and MAN, exported by their stages and read back frozen from their
+    model files, under the refiner's names for them."""
     folder = tmp_path_factory.mktemp("upstream")
-    tokenizer = TokenizerStage(TINY_TOKENIZER, {}, {}, data)
-    torch.save(tokenizer.export(), folder / "tokenizer.pt")
-    man = GeneratorStage(TINY_MAN, {}, {}, data, DECODING, str(folder / "tokenizer.pt"))
-    torch.save(man.export(), folder / "generator.pt")
-    return str(folder / "tokenizer.pt"), str(folder / "generator.pt")
+    tokenizer = TokenizerStage({"model": TINY_TOKENIZER}, data).export()
+    tokenizer = load_model(save_model(tokenizer, folder / "tokenizer.pt"), "tokenizer")
+    man_config = {**TINY_MAN, **shared_with(tokenizer.config)}
+    man = GeneratorStage({"model": man_config}, data, tokenizer=tokenizer).export()
+    man = load_model(save_model(man, folder / "generator.pt"), "man")
+    return {"tokenizer": tokenizer, "generator": man}
 
 
 def make_stage(data, upstream, cache_dir, loss=None, model=None, clip_frames=CLIP):
-    return RefinerStage(
-        {**TINY_MRN, **(model or {})}, loss or {}, {}, data, *upstream, DECODING,
-        clip_frames=clip_frames, cache_dir=str(cache_dir),
-    )  # fmt: skip
+    config = {
+        "model": {**TINY_MRN, **(model or {})}, "loss": loss or {}, "decoding": DECODING,
+        "clip_frames": clip_frames,
+    }  # fmt: skip
+    return RefinerStage(config, data, **upstream, cache_dir=str(cache_dir))
+
+
+def frozen_predictor(upstream) -> MotionMARPredictor:
+    """The predictor the refiner's inputs come from: the frozen networks, the test decoding."""
+    return MotionMARPredictor(upstream["tokenizer"], upstream["generator"], DECODING)
 
 
 def trainer(**kwargs) -> L.Trainer:
@@ -80,7 +93,7 @@ def test_inputs_are_generated_once_as_the_online_prediction_then_reused(
     # every frame of every train and validation sequence, through the online protocol
     assert sum(predictor_calls) == train.num_frames
     cached = stage.inputs.get(store, "train", module.train_sequences)
-    predictor = load_predictor(*upstream, DECODING)
+    predictor = frozen_predictor(upstream)
     for k, i in enumerate(module.train_sequences):
         expected = online_predict(predictor, sequence(train, i, "trackers"))
         torch.testing.assert_close(sequence(cached, k, "pred6d"), expected)
@@ -97,7 +110,7 @@ def test_inputs_are_generated_once_as_the_online_prediction_then_reused(
 def test_clips_are_the_last_frames_of_unpadded_windows(tmp_path, store, data, upstream):
     module = make_stage(data, upstream, tmp_path).datamodule(store, val_fraction=0.2)
     dataset = module.train_dataset()
-    train, predictor = store.split("train"), load_predictor(*upstream, DECODING)
+    train, predictor = store.split("train"), frozen_predictor(upstream)
     k = 0
     i, length = int(module.train_sequences[k]), int(train.lengths[module.train_sequences[k]])
     targets = sequence(train, i, "targets")
@@ -169,7 +182,7 @@ def test_short_sequences_are_whole_clips_and_batches_take_equal_clips(
     assert batch["pred6d"].shape == (2, 55 - WINDOW + 1, 22, 6)
     assert batch["trackers"].shape == (2, 55 - WINDOW + 1, 3, 18)
     generated = stage.inputs.get(store, "train", module.train_sequences)
-    with pytest.raises(Exception, match="does not hold the sequences"):
+    with pytest.raises(StoreError, match="does not hold the sequences"):
         ClipDataset(store.split("train"), module.train_sequences[::-1], generated, 55, WINDOW)
 
 
@@ -190,7 +203,7 @@ def test_fit_trains_the_refiner_and_logs_refined_beside_unrefined_metrics(
 
     # the unrefined numbers are the plain online evaluation of the frozen predictor
     metrics = metric_collection(fps=60)
-    evaluator = Evaluator(load_predictor(*upstream, DECODING), skeleton=store_skeleton(store))
+    evaluator = Evaluator(frozen_predictor(upstream), skeleton=store.skeleton)
     for batch in module.val_dataset():
         evaluator.update(metrics, batch)
     for name in ("mpjpe", "mpjve", "jitter"):
@@ -254,35 +267,38 @@ def test_optimizer_is_adamw_stepped_down_at_epoch_15(tmp_path, data, upstream):
 def test_export_loads_as_the_evaluators_refiner(tmp_path, store, data, upstream):
     stage = make_stage(data, upstream, tmp_path, model={"bidirectional": False})
     torch.nn.init.normal_(stage.model.head.weight, std=0.01)  # a visible correction
-    torch.save(stage.export(), tmp_path / "model.pt")
-    refiner = load_refiner(tmp_path / "model.pt")
+    refiner = load_model(save_model(stage.export(), tmp_path / "model.pt"), "refiner")
     assert not refiner.training and not any(p.requires_grad for p in refiner.parameters())
     assert refiner.config.causal and refiner.config.hidden == 16
     for key, value in stage.model.state_dict().items():
         assert torch.equal(refiner.state_dict()[key], value)
 
-    predictor = load_predictor(*upstream, DECODING)
+    predictor = frozen_predictor(upstream)
     plain = Evaluator(predictor).evaluate(store.split("test"))
     refined = Evaluator(predictor, refiner=refiner).evaluate(store.split("test"))
     assert refined.metrics["mpjpe"] != pytest.approx(plain.metrics["mpjpe"])
-    torch.save({"kind": "generator", "config": {}, "state_dict": {}}, tmp_path / "g.pt")
-    with pytest.raises(ValueError, match="not a refiner"):
-        load_refiner(tmp_path / "g.pt")
+    save_model(upstream["generator"], tmp_path / "g.pt")
+    with pytest.raises(ModelFileError, match="not a refiner"):
+        load_model(tmp_path / "g.pt", "refiner")
 
 
 @pytest.mark.parametrize(
-    "kwargs, message",
+    "kwargs, error, message",
     [
-        ({"loss": {"rotaton": 1.0}}, "unknown loss keys"),
-        ({"loss": {"rotation_distance": "chordal"}}, "rotation_distance must be one of"),
-        ({"loss": {"velocity_distance": "l2"}}, "velocity_distance must be one of"),
-        ({"loss": {"jitter": -1.0}}, "must be >= 0"),
-        ({"model": {"width": 8}}, "unknown model"),
-        ({"clip_frames": 22}, "clip_frames=22"),
+        ({"loss": {"rotaton": 1.0}}, ConfigKeyError, "rotaton"),
+        (
+            {"loss": {"rotation_distance": "chordal"}},
+            ValueError,
+            "rotation_distance must be one of",
+        ),
+        ({"loss": {"velocity_distance": "l2"}}, ValueError, "velocity_distance must be one of"),
+        ({"loss": {"jitter": -1.0}}, ValueError, "must be >= 0"),
+        ({"model": {"width": 8}}, ConfigKeyError, "width"),
+        ({"clip_frames": 22}, ValueError, "clip_frames=22"),
     ],
 )
-def test_bad_configuration_fails_clearly(kwargs, message, tmp_path, data, upstream):
-    with pytest.raises(ValueError, match=message):
+def test_bad_configuration_fails_clearly(kwargs, error, message, tmp_path, data, upstream):
+    with pytest.raises(error, match=message):
         make_stage(data, upstream, tmp_path, **kwargs)
 
 
@@ -300,19 +316,29 @@ def test_loss_terms_run_in_float32_under_mixed_precision(tmp_path, store, data, 
     assert all(value.dtype == torch.float32 for value in mixed.values())
 
 
-def test_a_checkpoint_restores_the_refiner(tmp_path, store, data, upstream):
+def test_a_checkpoint_restores_the_refiner(tmp_path, store, data, upstream, predictor_calls):
     stage = make_stage(data, upstream, tmp_path)
     run = trainer(max_epochs=1, limit_val_batches=0)
     run.fit(stage, stage.datamodule(store, val_fraction=0.2))
     run.save_checkpoint(tmp_path / "last.ckpt")
-    restored = RefinerStage.load_from_checkpoint(tmp_path / "last.ckpt")
+    saved = torch.load(tmp_path / "last.ckpt", weights_only=False)["state_dict"]
+    assert saved and all(key.startswith("model.") for key in saved)  # no upstream network
+    restored = RefinerStage.load_from_checkpoint(
+        tmp_path / "last.ckpt", **upstream, cache_dir=str(tmp_path)
+    )
+    assert restored.config == stage.config and restored.clip_frames == CLIP
     for key, value in stage.model.state_dict().items():
         assert torch.equal(restored.model.state_dict()[key], value)
-    assert restored.inputs.cache_dir == stage.inputs.cache_dir
+    predictor_calls.clear()
+    restored.datamodule(store, val_fraction=0.2).prepare_data()
+    assert predictor_calls == []  # the same inputs: the restored stage reads its run's cache
 
 
-def test_generating_with_a_tokenizer_of_another_window_fails_clearly(tmp_path, store, upstream):
-    inputs = GeneratedInputs(*upstream, Decoding.of(DECODING), window=10, cache_dir=tmp_path)
-    with pytest.raises(ValueError, match="takes 3 trackers and 20-frame windows"):
-        inputs.get(store, "test", np.arange(1))
+def test_generating_with_a_tokenizer_of_another_window_fails_clearly(
+    tmp_path, store, data, upstream
+):
+    # the tokenizer's window (20) and the data's (10) both named, before anything is generated
+    with pytest.raises(ValueError, match=r"(?s)tokenizer.*\b20\b.*\b10\b"):
+        stage = make_stage({**data, "window": 10}, upstream, tmp_path)
+        stage.inputs.get(store, "test", np.arange(1))
     assert not any(tmp_path.rglob(COMPLETE))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import lightning as L
 import pytest
 import torch
+from omegaconf.errors import ConfigKeyError
 
 from mmar import losses
 from mmar.body import Skeleton
@@ -14,8 +15,8 @@ from mmar.data.prepare import prepare
 from mmar.eval.baselines import MeanPosePredictor
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
-from mmar.stages import TokenizerStage, load_tokenizer
-from mmar.stages.tokenizer import Reconstruction
+from mmar.models.checkpoint import ModelFileError, load_model, save_model
+from mmar.stages.tokenizer import Reconstruction, TokenizerLoss, TokenizerStage
 from tests.conftest import TINY_TOKENIZER
 from tests.stages.conftest import quiet_trainer
 
@@ -37,11 +38,11 @@ def data_section(tracked=(15, 20, 21), rest_joints=None) -> dict:
     return {"tracked_joints": list(tracked), "rest_joints": rest, "fps": 60, "window": 20}
 
 
-def stage_for(store=None, loss=None, optim=None, tracked=(15, 20, 21), **model) -> TokenizerStage:
+def stage_for(store=None, tracked=(15, 20, 21), section=None, **model) -> TokenizerStage:
+    """The tiny tokenizer's stage; ``section`` the config's other keys (loss, optim, schedule)."""
     rest = store.manifest["skeleton"]["rest_joints"] if store is not None else None
-    return TokenizerStage(
-        {**TINY_TOKENIZER, **model}, loss or {}, optim or {}, data_section(tracked, rest)
-    )
+    config = {"model": {**TINY_TOKENIZER, **model}, **(section or {})}
+    return TokenizerStage(config, data_section(tracked, rest))
 
 
 def random_batch(size: int = 4, joints: int = 3) -> dict[str, torch.Tensor]:
@@ -74,7 +75,7 @@ def test_every_parameter_receives_a_gradient(store):
     stage = stage_for(store)
     batch = next(iter(MotionDataModule(store, batch_size=8).train_dataloader()))
     terms, _ = stage.loss_terms(batch)
-    sum(stage.loss_weights[k] * v for k, v in terms.items()).backward()
+    stage.weighted(terms).backward()
     silent = [n for n, p in stage.model.named_parameters() if p.grad is None or not p.grad.any()]
     assert not silent
 
@@ -85,9 +86,17 @@ def test_zero_weights_skip_their_terms(monkeypatch):
 
     for name in ("velocity", "local_joints", "hand_alignment", "fk_positions"):
         monkeypatch.setattr(losses, name, must_not_run)
-    stage = stage_for(loss={"velocity": 0, "local_joints": 0, "hands": 0})
+    stage = stage_for(section={"loss": {"velocity": 0, "local_joints": 0, "hands": 0}})
     terms, _ = stage.loss_terms(random_batch())
     assert set(terms) == {"rec", "vq"}
+
+
+def test_the_loss_is_the_weighted_sum_of_its_terms():
+    stage = stage_for(section={"loss": {"rec": 2.0, "velocity": 0.5, "vq": 3.0}})
+    assert isinstance(stage.loss_weights, TokenizerLoss)
+    assert (stage.loss_weights.rec, stage.loss_weights.hands) == (2.0, 5.0)  # 5: the default
+    terms = {"rec": torch.tensor(1.0), "velocity": torch.tensor(4.0), "vq": torch.tensor(0.5)}
+    assert stage.weighted(terms).item() == pytest.approx(2.0 + 2.0 + 1.5)
 
 
 def test_the_paper_weights_are_reachable_by_config():
@@ -96,9 +105,10 @@ def test_the_paper_weights_are_reachable_by_config():
     from mmar.config import compose
 
     paper = OmegaConf.to_container(compose("train", ["recipe=paper"]).tokenizer.loss)
+    # levels: the spatial hierarchy's term, at its default (the temporal tokenizer has none)
     assert paper == {"rec": 1.0, "root_weight": 1.0, "velocity": 0.0, "local_joints": 5.0,
-                     "hands": 5.0, "vq": 0.25}  # fmt: skip
-    stage = stage_for(loss=paper).eval()
+                     "hands": 5.0, "vq": 0.25, "levels": 1.0}  # fmt: skip
+    stage = stage_for(section={"loss": paper}).eval()
     batch = random_batch()
     terms, _ = stage.loss_terms(batch)
     assert set(terms) == {"rec", "local_joints", "hands", "vq"}
@@ -108,32 +118,35 @@ def test_the_paper_weights_are_reachable_by_config():
 
 
 def test_four_trackers_set_the_model_input():
-    stage = stage_for(tracked=(0, 15, 20, 21))
+    with pytest.raises(ValueError, match="tracker_joints=3 but the data has 4"):
+        stage_for(tracked=(0, 15, 20, 21))  # the model's size is given, not taken from the data
+    stage = stage_for(tracked=(0, 15, 20, 21), tracker_joints=4)
     assert stage.model.config.tracker_joints == 4
     terms, _ = stage.loss_terms(random_batch(joints=4))
     assert set(terms) == set(TERMS)
 
 
 @pytest.mark.parametrize(
-    ("kwargs", "message"),
+    ("kwargs", "error", "message"),
     [
-        ({"loss": {"recon": 1.0}}, "unknown loss keys"),
-        ({"optim": {"momentum": 0.9}}, "unknown optim keys"),
-        ({"loss": {"hands": -1.0}}, "must be >= 0"),
-        ({"tracker_joints": 4}, "tracker_joints=4 but the data has 3"),
-        ({"tracked": (15, 20)}, r"do not include joints \[21\]"),
-        ({"loss": {"rec": 0, "velocity": 0, "local_joints": 0, "hands": 0, "vq": 0}}, "weight 0"),
+        ({"section": {"loss": {"recon": 1.0}}}, ConfigKeyError, r"loss\.recon"),
+        ({"section": {"optim": {"momentum": 0.9}}}, ConfigKeyError, r"optim\.momentum"),
+        ({"section": {"schedule": {"step": 3}}}, ConfigKeyError, r"schedule\.step"),
+        ({"section": {"loss": {"hands": -1.0}}}, ValueError, "must be >= 0"),
+        ({"tracker_joints": 4}, ValueError, "tracker_joints=4 but the data has 3"),
+        ({"tracked": (15, 20), "tracker_joints": 2}, ValueError, r"do not include joints \[21\]"),
+        ({"section": {"loss": dict.fromkeys(TERMS, 0)}}, ValueError, "weight 0"),
     ],
 )
-def test_bad_configuration_is_named(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+def test_bad_configuration_is_named(kwargs, error, message):
+    with pytest.raises(error, match=message):
         stage_for(**kwargs)
 
 
 def test_missing_data_keys_are_named():
-    with pytest.raises(ValueError, match="data lacks"):
+    with pytest.raises(ValueError, match=r"lacks \['rest_joints'\]"):
         TokenizerStage(
-            TINY_TOKENIZER, {}, {}, {"tracked_joints": [15, 20, 21], "fps": 60, "window": 20}
+            {"model": TINY_TOKENIZER}, {"tracked_joints": [15, 20, 21], "fps": 60, "window": 20}
         )
 
 
@@ -146,14 +159,10 @@ class LearningRates(L.Callback):
 
 
 def test_learning_rate_steps_at_the_milestones(store):
-    optim = {
-        "lr": 1e-2,
-        "weight_decay": 0.1,
-        "betas": [0.8, 0.9],
-        "milestones": [1, 3],
-        "gamma": 0.5,
-    }
-    stage = stage_for(store, optim=optim)
+    optim = {"lr": 1e-2, "weight_decay": 0.1, "betas": [0.8, 0.9]}
+    stage = stage_for(
+        store, section={"optim": optim, "schedule": {"milestones": [1, 3], "gamma": 0.5}}
+    )
     recorder = LearningRates()
     dm = MotionDataModule(store, batch_size=8, windows_per_sequence=1)
     trainer(max_epochs=4, limit_train_batches=1, limit_val_batches=0, callbacks=[recorder]).fit(
@@ -169,8 +178,10 @@ def test_export_and_load_give_the_same_tokenizer(tmp_path):
     with torch.no_grad():
         stage.model.quantizer.codebook.weight.normal_()  # away from the initialisation
     stage.model.quantizer.usage_ema.fill_(0.5)
-    torch.save(stage.export(), tmp_path / "model.pt")
-    loaded = load_tokenizer(tmp_path / "model.pt")
+    assert stage.export() is stage.model
+    save_model(stage.export(), tmp_path / "model.pt")
+    loaded = load_model(tmp_path / "model.pt", "tokenizer")
+    assert type(loaded) is type(stage.model) and loaded.config == stage.model.config
     assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())
     assert torch.equal(loaded.quantizer.usage_ema, stage.model.quantizer.usage_ema)
     batch = random_batch()
@@ -183,8 +194,8 @@ def test_export_and_load_give_the_same_tokenizer(tmp_path):
 
 def test_load_rejects_another_stage_file(tmp_path):
     torch.save({"kind": "refiner", "config": {}, "state_dict": {}}, tmp_path / "model.pt")
-    with pytest.raises(ValueError, match="not a tokenizer model file"):
-        load_tokenizer(tmp_path / "model.pt")
+    with pytest.raises(ModelFileError, match="not a tokenizer model file"):
+        load_model(tmp_path / "model.pt", "tokenizer")
 
 
 def score(predictor, dm: MotionDataModule, skeleton: Skeleton) -> dict[str, float]:
@@ -201,7 +212,7 @@ def test_a_short_training_reconstructs_far_better_than_the_mean_pose(store, one_
     L.seed_everything(0)
     dm = MotionDataModule(store, batch_size=32, windows_per_sequence=40, val_fraction=0.2)
     model = {"width": 64, "code_dim": 16, "codebook_size": 64, "dropout": 0.0}
-    stage = stage_for(store, optim={"lr": 2e-3}, **model)
+    stage = stage_for(store, section={"optim": {"lr": 2e-3}}, **model)
     trainer(max_epochs=30, limit_val_batches=0).fit(stage, dm)  # about 500 steps
     skeleton = Skeleton(torch.tensor(store.manifest["skeleton"]["rest_joints"]))
     trained = score(Reconstruction(stage.model.eval()), dm, skeleton)

@@ -11,9 +11,9 @@ The pipeline (one 20-frame window of trackers at a time, the online protocol):
 4. (in the pipeline, over the whole sequence) a unidirectional 2-layer GRU refiner, residual
    (:class:`~mmar.models.refiner.MotionRefiner` with ``bidirectional=False``).
 
-The latents are the part tokenizers' standardised ones (:mod:`mmar.models.sage_vqvae`); the part
+The latents are the part tokenizers' standardised ones (:mod:`mmar.models.sage.vqvae`); the part
 VQ-VAEs' own decoders only serve their training. The denoisers are in
-:mod:`mmar.models.sage_diffusion`.
+:mod:`mmar.models.sage.diffusion`.
 """
 
 from __future__ import annotations
@@ -24,10 +24,9 @@ import torch
 from torch import Tensor, nn
 
 from mmar.body import NUM_JOINTS
-from mmar.data.features import TRACKER_DIM
+from mmar.layout import ROT6D, TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
-from mmar.models.sage_diffusion import LatentDenoiser
-from mmar.models.tokenizer import ROT6D
+from mmar.models.sage.diffusion import LatentDenoiser
 from mmar.models.transformer import TorchTransformerStack
 
 
@@ -163,7 +162,7 @@ class SagePredictor(nn.Module):
             raise ValueError(f"SagePredictor: noise must be one of {list(NOISE)}, got {noise!r}")
         self.upper, self.lower, self.decoder = upper, lower, decoder
         self.steps, self.seed, self.noise = steps, seed, noise
-        self._generator: torch.Generator | None = None
+        self._rng: torch.Generator | None = None
 
     @property
     def window(self) -> int:
@@ -178,16 +177,16 @@ class SagePredictor(nn.Module):
 
     def reseed(self) -> None:
         """Draw the noise from the seed again, as if no window had been predicted yet."""
-        self._generator = None
+        self._rng = None
 
     def _draws(self, device: torch.device) -> torch.Generator | None:
         if self.noise == "shared":  # the same draws at every call
             return torch.Generator(device).manual_seed(0 if self.seed is None else self.seed)
         if self.seed is None:
             return None
-        if self._generator is None or self._generator.device != device:
-            self._generator = torch.Generator(device).manual_seed(self.seed)
-        return self._generator
+        if self._rng is None or self._rng.device != device:
+            self._rng = torch.Generator(device).manual_seed(self.seed)
+        return self._rng
 
     def latents(self, trackers: Tensor) -> tuple[Tensor, Tensor]:
         """The sampled ``(upper, lower)`` latents ``[N, 20, C]`` of the windows."""

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mmar.body.skeleton import NUM_JOINTS, PARENTS
+from mmar.body.skeleton import NUM_JOINTS, PARENTS, Skeleton
 from mmar.utils import NpzError, read_npz
 
 
@@ -74,3 +74,10 @@ def rest_joints_from_model_file(
     if not np.isfinite(joints).all():
         raise ModelFileError(f"{path}: rest joints are not finite")
     return torch.from_numpy(joints)
+
+
+def skeleton_from_model_file(
+    path: str | Path, betas: Tensor | np.ndarray | None = None
+) -> Skeleton:
+    """The protocol skeleton with the rest joints of a user's SMPL-H ``model.npz``."""
+    return Skeleton(rest_joints_from_model_file(path, betas), source=f"model:{Path(path).name}")

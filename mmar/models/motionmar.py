@@ -6,14 +6,14 @@ generated scale by scale with MAN's KV cache, then ``f_hat`` and the window's tr
 the frozen decoder. The pipeline evaluates with it, and the refiner stage makes its training inputs
 with it (DESIGN.md §7: frozen MAN and decoder in eval mode, test decoding settings).
 
-:class:`Decoding` holds the decoding settings of ``conf/train.yaml`` ``generator.decoding``; the
+:class:`Decoding` holds the test decoding settings (the config's ``eval.decoding``); the
 release decodes S1 softly with ``tau = 2.75`` and no guidance.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import Tensor, nn
@@ -22,18 +22,18 @@ from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.quantizer import DECODE_MODES
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
 
-# MAN fields that must equal the tokenizer's (MANConfig name -> TokenizerConfig name).
-SHARED_FIELDS = {
-    "vocab_size": "codebook_size",
-    "code_dim": "code_dim",
-    "scales": "scales",
-    "tracker_joints": "tracker_joints",
-    "tracker_dim": "tracker_dim",
-    "continuous": "continuous",
-}
+# MAN fields that must equal the tokenizer's: MAN predicts the tokenizer's tokens.
+SHARED_FIELDS = (
+    "codebook_size",
+    "code_dim",
+    "scales",
+    "tracker_joints",
+    "tracker_dim",
+    "continuous",
+)
 
 
-@dataclass(frozen=True)
+@dataclass
 class Decoding:
     """How MAN's outputs become codes: ``mode`` argmax | sample | soft (see the quantiser).
 
@@ -60,27 +60,26 @@ class Decoding:
 
     @classmethod
     def of(cls, decoding: Mapping | Decoding | None) -> Decoding:
-        """From a config section; unknown keys are an error (a typo would silently do nothing)."""
+        """From a config section (the config system has checked its keys)."""
         if decoding is None or isinstance(decoding, Decoding):
             return decoding or cls()
-        unknown = set(decoding) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(
-                f"decoding: unknown keys {sorted(unknown)}; known: {[f.name for f in fields(cls)]}"
-            )
         return cls(**decoding)
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
+def shared_with(tokenizer: TokenizerConfig) -> dict:
+    """The MAN config fields a tokenizer fixes (``MANConfig(**shared_with(tok), depth=...)``)."""
+    return {name: getattr(tokenizer, name) for name in SHARED_FIELDS}
+
+
 def check_compatible(tokenizer: TokenizerConfig, man: MANConfig) -> None:
     """MAN predicts the tokenizer's tokens: codebook, code size, scales and trackers must agree."""
     mismatched = [
-        f"{man_field}={getattr(man, man_field)} but the tokenizer's {tok_field} is "
-        f"{getattr(tokenizer, tok_field)}"
-        for man_field, tok_field in SHARED_FIELDS.items()
-        if getattr(man, man_field) != getattr(tokenizer, tok_field)
+        f"{name}={getattr(man, name)} but the tokenizer's is {getattr(tokenizer, name)}"
+        for name in SHARED_FIELDS
+        if getattr(man, name) != getattr(tokenizer, name)
     ]
     if mismatched:
         raise ValueError(f"the MAN config does not fit the tokenizer: {'; '.join(mismatched)}")
@@ -93,8 +92,8 @@ class MotionMARPredictor(nn.Module):
     decoder's dropout have no place at inference), and ``train()`` keeps them there, so a refiner
     stage may hold the predictor as a submodule. Construction changes neither their mode nor
     ``requires_grad``: the generator stage wraps its live MAN to validate it.
-    ``load_predictor`` (:mod:`mmar.stages.generator`) builds one from frozen model files. ``seed``
-    fixes the draws of ``mode="sample"``: the generator is created on the first call's device and
+    The pipeline builds one from frozen model files (:mod:`mmar.families.motionmar`). ``seed``
+    fixes the draws of ``mode="sample"``: the random generator is created on the first call's device and
     advances from call to call, so a run is reproducible as a whole.
     """
 
@@ -110,7 +109,7 @@ class MotionMARPredictor(nn.Module):
         self.tokenizer, self.man = tokenizer, man
         self.decoding = Decoding.of(decoding)
         self.seed = seed
-        self._generator: torch.Generator | None = None
+        self._rng: torch.Generator | None = None
 
     def train(self, mode: bool = True) -> MotionMARPredictor:
         return super().train(False)
@@ -118,9 +117,9 @@ class MotionMARPredictor(nn.Module):
     def _draws(self, device: torch.device) -> torch.Generator | None:
         if self.seed is None or self.decoding.mode != "sample":
             return None
-        if self._generator is None or self._generator.device != device:
-            self._generator = torch.Generator(device).manual_seed(self.seed)
-        return self._generator
+        if self._rng is None or self._rng.device != device:
+            self._rng = torch.Generator(device).manual_seed(self.seed)
+        return self._rng
 
     @torch.no_grad()
     def generate(self, trackers: Tensor) -> Tensor:

@@ -31,9 +31,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mmar.body import GROUPS, NUM_JOINTS
-from mmar.data.features import TRACKER_DIM
+from mmar.layout import ROT6D, TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
-from mmar.models.tokenizer import ROT6D, MotionTokenizer, TokenizerConfig, TokenizerOutput
+from mmar.models.quantizer import restart_codes
+from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig, TokenizerOutput
 from mmar.models.transformer import TorchTransformerStack
 
 PARTS: dict[str, tuple[int, ...]] = {
@@ -62,7 +63,7 @@ class SageTokenizerConfig:
     code_dim: int = 384
     codebook_size: int = 512
     beta: float = 0.25  # commitment weight ||z_e - sg(z_q)||^2
-    restart_after: int = 0  # re-initialise codes unused for this many training steps (0: never)
+    restart_after: int = 100  # re-initialise codes unused for this many training steps (0: never)
     scales: tuple[int, ...] = (5, 10, 20)
 
     def __post_init__(self) -> None:
@@ -138,16 +139,8 @@ class VectorQuantizer(nn.Module):
     @torch.no_grad()
     def _restart_dead(self, used: Tensor, z_e: Tensor) -> Tensor:
         self.unused_steps.add_(1).masked_fill_(used, 0)
-        dead = (self.unused_steps >= self.restart_after).nonzero().squeeze(1)
-        if dead.numel():
-            pool = z_e.reshape(-1, z_e.shape[-1])
-            pick = torch.randint(len(pool), (dead.numel(),), device=pool.device)
-            self.codebook.weight[dead] = pool[pick].to(self.codebook.weight.dtype)
-            self.unused_steps[dead] = 0
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            torch.distributed.broadcast(self.codebook.weight.data, 0)
-            torch.distributed.broadcast(self.unused_steps, 0)
-        return torch.tensor(float(dead.numel()), device=z_e.device)
+        pool = z_e.reshape(-1, z_e.shape[-1])
+        return restart_codes(self.codebook, self.unused_steps, self.restart_after, pool)
 
 
 class PartVQVAE(nn.Module):

@@ -1,7 +1,7 @@
 """SAGE's stratified latent diffusion: DiT-style AdaLN denoisers, a cosine schedule, DDIM sampling.
 
 The upper-body denoiser generates the upper part's standardised latent (see
-:mod:`mmar.models.sage_vqvae`) from the trackers; the lower-body one generates the lower part's
+:mod:`mmar.models.sage.vqvae`) from the trackers; the lower-body one generates the lower part's
 from the trackers and the upper latent.
 
 - **Schedule** (Nichol & Dhariwal, 2021): ``alpha_bar(t) = f(t) / f(0)`` with
@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mmar.data.features import TRACKER_DIM
+from mmar.layout import TRACKER_DIM
 from mmar.models.checks import check_heads, check_sizes
 from mmar.models.man import modulate
 from mmar.models.transformer import sinusoidal_positions
@@ -82,11 +82,12 @@ def ddim_sample(
 ) -> Tensor:
     """Deterministic DDIM (eta = 0) from noise drawn with ``generator`` (global RNG if None);
     ``shared``: one initial noise for every sample of the batch."""
-    device = alpha_bar.device
+    device, dtype = alpha_bar.device, alpha_bar.dtype  # the model's precision (float64 in tests)
     if shared:
-        x = torch.randn((1, *shape[1:]), generator=generator, device=device).expand(shape)
+        x = torch.randn((1, *shape[1:]), generator=generator, device=device, dtype=dtype)
+        x = x.expand(shape)
     else:
-        x = torch.randn(shape, generator=generator, device=device)
+        x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
     timesteps = ddim_timesteps(len(alpha_bar), steps)
     for t, t_next in zip(timesteps, [*timesteps[1:], None], strict=True):
         x0 = denoise(x, torch.full((shape[0],), t, device=device, dtype=torch.long))
@@ -212,7 +213,9 @@ class LatentDenoiser(nn.Module):
                 f"LatentDenoiser: expected latents [B, {expected[0]}, {expected[1]}], "
                 f"got {tuple(x_t.shape)}"
             )
-        cond = context + self.time_mlp(timestep_embedding(t, self.config.width))[:, None]
+        cond = (
+            context + self.time_mlp(timestep_embedding(t, self.config.width).to(context))[:, None]
+        )
         x = self.latent_in(x_t) + self.positions
         for block in self.blocks:
             x = block(x, cond)

@@ -12,7 +12,7 @@ the quantiser's code usage and perplexity.
 
 When training ends, the per-channel mean and standard deviation of each part's raw latent (``z_q``,
 the TMT's ``f_hat``) over up to ``stats_batches`` training batches become the tokenizers'
-standardisation: the latent every later stage works with (:mod:`mmar.models.sage_vqvae`).
+standardisation: the latent every later stage works with (:mod:`mmar.models.sage.vqvae`).
 
 Validation: both parts reconstruct the consecutive windows of each validation sequence, assembled
 into one body (the upper part's root) and scored with every published metric (the offline protocol,
@@ -22,8 +22,8 @@ as the TMT stage), beside the parts' loss terms ``val/{upper,lower}/<term>``.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
 
-import lightning as L
 import torch
 from torch import Tensor
 
@@ -32,20 +32,34 @@ from mmar.body import GROUPS
 from mmar.body.rotations import sixd_to_rotmat
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
-from mmar.models.sage_vqvae import SageTokenizerConfig, SageTokenizers
-from mmar.stages.common import check_data, export_model, with_defaults
-from mmar.stages.sage import (
-    OPTIM_DEFAULTS,
-    TOKENIZERS_KIND,
-    adamw_multistep,
-    check_weights,
-    data_sizes,
-    model_config,
-    sequence_windows,
-)
-from mmar.utils import plain
+from mmar.layout import HEAD
+from mmar.models.sage.vqvae import SageTokenizerConfig, SageTokenizers
+from mmar.stages.base import DatasetInfo, Stage, sequence_windows
+from mmar.stages.config import AdamW, Fit, LossWeights, MultiStep
 
-LOSS_DEFAULTS = {"rec": 1.0, "velocity": 10.0, "local_joints": 5.0, "hands": 5.0, "vq": 1.0}
+
+@dataclass
+class PartLoss(LossWeights):
+    """Per part, summed over both parts (the TMT stage's release weights; SAGE publishes none)."""
+
+    rec: float = 1.0
+    velocity: float = 10.0
+    local_joints: float = 5.0
+    hands: float = 5.0  # the upper body's wrists
+    vq: float = 1.0
+
+
+@dataclass
+class SageVQVAESection:
+    _target_: str = "mmar.stages.sage.vqvae.SageVQVAEStage"
+    model: SageTokenizerConfig = field(
+        default_factory=lambda: SageTokenizerConfig(restart_after=100)
+    )
+    loss: PartLoss = field(default_factory=PartLoss)
+    optim: AdamW = field(default_factory=lambda: AdamW(lr=2.0e-4, betas=(0.9, 0.99)))
+    schedule: MultiStep = field(default_factory=lambda: MultiStep(milestones=[60, 80]))
+    stats_batches: int = 100  # training batches the latent statistics are measured on
+    fit: Fit = field(default_factory=lambda: Fit(epochs=100, val_every=10))
 
 
 class PartsReconstruction:
@@ -60,31 +74,26 @@ class PartsReconstruction:
         return self.model.reconstruct(targets, trackers)
 
 
-class SageVQVAEStage(L.LightningModule):
-    def __init__(self, model: dict, loss: dict, optim: dict, data: dict, stats_batches: int = 100):
-        super().__init__()
-        model, loss, optim, data = (dict(plain(x)) for x in (model, loss, optim, data))
-        skeleton = check_data("SageVQVAEStage", data)
-        self.loss_weights = with_defaults("SageVQVAEStage", "loss", loss, LOSS_DEFAULTS)
-        check_weights("SageVQVAEStage", self.loss_weights, tuple(LOSS_DEFAULTS))
-        self.optim_config = with_defaults("SageVQVAEStage", "optim", optim, OPTIM_DEFAULTS)
-        if stats_batches < 1:
-            raise ValueError(f"SageVQVAEStage: stats_batches must be >= 1, got {stats_batches}")
-        self.save_hyperparameters({
-            "model": model, "loss": loss, "optim": optim, "data": data,
-            "stats_batches": stats_batches,
-        })  # fmt: skip
-        config = model_config("SageVQVAEStage", SageTokenizerConfig, model, data_sizes(data))
-        self.model = SageTokenizers(config)
-        self.stats_batches, self.window = stats_batches, config.window
-        self.skeleton = skeleton
-        self.tracked_joints = tuple(int(j) for j in data["tracked_joints"])
+class SageVQVAEStage(Stage):
+    Config = SageVQVAESection
+
+    def __init__(self, config: dict | None, dataset: DatasetInfo | dict):
+        super().__init__(config, dataset)
+        self.loss_weights = asdict(PartLoss(**self.config["loss"]))
+        self.stats_batches = int(self.config["stats_batches"])
+        if self.stats_batches < 1:
+            raise ValueError(
+                f"SageVQVAEStage: stats_batches must be >= 1, got {self.stats_batches}"
+            )
+        model = SageTokenizerConfig(**self.config["model"])
+        self.check_sizes(model)
+        self.model = SageTokenizers(model)
         if self.loss_weights["hands"]:  # a layout without the head or a wrist fails here
-            losses.tracker_rows(self.tracked_joints, (losses.HEAD, *GROUPS["hands"]))
-        self.val_metrics = metric_collection(fps=data["fps"], prefix="val/")
+            losses.tracker_rows(self.tracked_joints, (HEAD, *GROUPS["hands"]))
+        self.val_metrics = metric_collection(fps=self.dataset.fps, prefix="val/")
         self.evaluator = Evaluator(
             PartsReconstruction(self.model), protocol="offline", window=self.window,
-            fps=data["fps"], skeleton=skeleton,
+            fps=self.dataset.fps, skeleton=self.skeleton,
         )  # fmt: skip
 
     # --- training ----------------------------------------------------------------------------
@@ -134,9 +143,6 @@ class SageVQVAEStage(L.LightningModule):
         self.log_dict({f"train/{k}": v for k, v in {**terms, **stats}.items()}, batch_size=size)
         return total
 
-    def configure_optimizers(self):
-        return adamw_multistep(self.model.parameters(), self.optim_config)
-
     # --- the latent statistics ---------------------------------------------------------------
 
     def on_train_end(self) -> None:
@@ -178,14 +184,3 @@ class SageVQVAEStage(L.LightningModule):
             terms, _ = self.loss_terms(windows)
             self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=count)
         self.evaluator.update(self.val_metrics, batch)
-
-    def on_validation_epoch_end(self) -> None:
-        self.log_dict({k: v.float() for k, v in self.val_metrics.compute().items()})
-        self.val_metrics.reset()
-
-    # --- the stage's product -----------------------------------------------------------------
-
-    def export(self) -> dict:
-        """What the pipeline saves as the stage's ``model.pt``: both tokenizers and their
-        latent statistics."""
-        return export_model(TOKENIZERS_KIND, self.model)
