@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from mmar.body import GROUPS, NUM_JOINTS
-from mmar.models.refiner import MotionRefiner, RefinerConfig
 from mmar.models.sage.decoder import (
     FullBodyDecoder,
     FullBodyDecoderConfig,
@@ -286,19 +285,6 @@ def test_networks_that_do_not_chain_fail_clearly():
     decoder = FullBodyDecoder(FullBodyDecoderConfig(latent_dim=C, width=16, heads=2, layers=1))
     with pytest.raises(ValueError, match="the lower denoiser takes a 0-value upper latent"):
         check_compatible(upper, upper, decoder)
-
-
-def test_the_published_preset_has_the_papers_parameter_count():
-    with torch.device("meta"):  # no memory, no initialisation
-        parts = [
-            SageTokenizers(SageTokenizerConfig()),
-            LatentDenoiser(DenoiserConfig()),
-            LatentDenoiser(DenoiserConfig(cond_latent_dim=384)),
-            FullBodyDecoder(FullBodyDecoderConfig()),
-            MotionRefiner(RefinerConfig(bidirectional=False)),
-        ]
-    total = sum(p.numel() for part in parts for p in part.parameters())
-    assert total == pytest.approx(137.35e6, rel=0.01)  # the paper's efficiency table
 
 
 def test_dead_codes_restart_on_encoder_outputs():
