@@ -8,6 +8,7 @@ python train.py experiment=paper_s1 data.amass_root=/data/AMASS data.split_dir=/
 from __future__ import annotations
 
 import logging
+import sys
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -16,7 +17,7 @@ from omegaconf import DictConfig
 
 import mmar.config  # noqa: F401  (registers the resolvers and structured configs conf/ uses)
 from mmar.loggers import Loggers, output_dir
-from mmar.pipeline import run
+from mmar.pipeline import ConfigError, run
 from mmar.report import print_record
 from mmar.results import failure_record
 
@@ -28,6 +29,12 @@ def main(cfg: DictConfig) -> float | None:
     loggers = Loggers(cfg, output_dir(cfg))
     try:
         record = run(cfg, loggers)
+    except ConfigError as error:  # found before any work: nothing ran, so no record
+        loggers.close(exit_code=1)
+        log.error("config error: %s", error)
+        if HydraConfig.get().mode != RunMode.MULTIRUN:
+            sys.exit(2)
+        return None
     except Exception as error:
         record = failure_record(cfg, error)
         loggers.close(exit_code=1)

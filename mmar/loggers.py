@@ -1,4 +1,4 @@
-"""A job's loggers: CSV/TensorBoard folders per stage, one W&B run for the job (offline unless the
+"""A job's loggers: CSV folders per stage, one W&B run for the job (offline unless the
 user sets WANDB_MODE), and the job's label and log folder."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from mmar.paths import cache_dir as default_cache_dir
 
 
 class Loggers:
-    """Per-stage loggers of one job: CSV/TensorBoard folders per stage, one W&B run for the job."""
+    """Per-stage loggers of one job: CSV folders per stage, one W&B run for the job."""
 
     def __init__(self, cfg: DictConfig, output_dir: Path):
         self.cfg, self.output_dir, self.wandb_run = cfg, output_dir, None

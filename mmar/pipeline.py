@@ -188,8 +188,19 @@ def eval_device(cfg: DictConfig) -> torch.device:
     return torch.device(wanted)
 
 
+class ConfigError(ValueError):
+    """A config that cannot run, found before any work starts: the job writes no record."""
+
+
 def check_config(cfg: DictConfig) -> Family:
     """The job's family, its stages and weights are consistent, and it holds no other sections."""
+    try:
+        return _check_config(cfg)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
+def _check_config(cfg: DictConfig) -> Family:
     family = get_family(cfg.family)
     unknown = [s for s in cfg.stages if s not in family.stages]
     if unknown:

@@ -103,6 +103,31 @@ def load_records(directory: str | Path = RUNS_DIR, kind: str | None = None) -> l
     return records
 
 
+# What two runs may differ in and still be seeds of one experiment: the seed, where files go, how
+# much is printed and logged.
+INCOMPARABLE = ("seed", "paths", "progress", "logger", "hydra", "prepare")
+
+
+def comparability_key(config: Mapping[str, Any], data_fingerprint: str | None = None) -> str:
+    """A hash of the resolved config without what does not change the result (:data:`INCOMPARABLE`,
+    ``meta.sweep``, each stage's logging cadence, SAGE's refiner seed), and of the data's bytes:
+    records with one key are reruns of one experiment up to the seed."""
+    from mmar.stages.config import CADENCE
+    from mmar.utils import stable_hash
+
+    sections = {}
+    for name, section in config.items():
+        if name in INCOMPARABLE:
+            continue
+        if isinstance(section, Mapping) and isinstance(section.get("fit"), Mapping):
+            fit = {k: v for k, v in section["fit"].items() if k not in CADENCE}
+            section = {**{k: v for k, v in section.items() if k != "seed"}, "fit": fit}
+        sections[name] = section
+    if isinstance(sections.get("meta"), Mapping):
+        sections["meta"] = {k: v for k, v in sections["meta"].items() if k != "sweep"}
+    return stable_hash({"config": sections, "data": data_fingerprint})
+
+
 def train_record(
     cfg, family, store, fingerprint: str, runs: Mapping, result, timings: dict
 ) -> dict:
@@ -130,6 +155,7 @@ def train_record(
                                "seconds_per_1000_frames": 1000 * result.seconds / max(result.frames, 1)},
         config=OmegaConf.to_container(cfg, resolve=True),
     )  # fmt: skip
+    record["comparable"] = comparability_key(record["config"], fingerprint)
     record["path"] = str(write_record(record, results_dir(cfg) / "runs"))
     return record
 

@@ -228,6 +228,16 @@ def test_a_job_without_the_predictors_stages_fails_before_training():
         check_config(compose("train", ["stages=[tokenizer]"]))
 
 
+def test_a_config_error_exits_2_and_writes_no_record(tmp_path):
+    job = _train(
+        tmp_path, "model=sage", "recipe=paper", stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    output, _ = job.communicate(timeout=300)
+    assert job.returncode == 2, output
+    assert "config error" in output and "which are not sage's" in output
+    assert not (tmp_path / "results").exists()
+
+
 def test_a_typo_in_a_stage_section_fails_when_the_config_is_composed():
     from hydra.errors import ConfigCompositionException
 

@@ -197,10 +197,11 @@ def test_difference_only_where_the_paper_reports_the_table(tmp_path):
     assert (out / "main_s2.md").exists() and not (out / "scales_s1.md").exists()
 
 
-def test_failed_runs_are_footnoted_and_baselines_and_unknowns_listed(tmp_path):
+def test_failed_runs_are_in_no_table_and_baselines_and_unknowns_listed(tmp_path, capsys):
     runs = tmp_path / "runs"
     train(runs)
     run_id = failed(runs, ablation="no_sac", error="RuntimeError: CUDA out of memory\n  in MAN")
+    failed(runs, data="gorp")
     train(runs, model="my_net")
     evaluate = {
         "protocol": "online",
@@ -211,15 +212,65 @@ def test_failed_runs_are_footnoted_and_baselines_and_unknowns_listed(tmp_path):
     write_record(new_record("evaluate", predictor="mean_pose", **evaluate), runs)
     write_record(new_record("evaluate", predictor="ground_truth", **evaluate), runs)
     out = tables(tmp_path)
-    ablation = (out / "ablation_s1.md").read_text()
+    assert not (out / "ablation_s1.md").exists() and not (out / "main_gorp.md").exists()
+    assert all(run_id not in p.read_text() for p in out.glob("*_*.md"))
     assert (
-        f"Failed, not in the table: {run_id} (MotionMAR w/o SAC, seed 1): RuntimeError: CUDA out of memory in MAN"
-        in ablation
+        f"- {run_id} (s1, MotionMAR w/o SAC, seed 1): RuntimeError: CUDA out of memory in MAN"
+        in (out / "README.md").read_text()
     )
-    assert "| MotionMAR w/o SAC | ours" not in ablation
-    assert run_id in (out / "README.md").read_text()
     main = [r[0] for r in markdown_rows(out / "main_s1.md")[1:] if r[1].startswith("ours")]
     assert main == ["MotionMAR", "Mean pose (ours)", "my_net"]
+    capsys.readouterr()
+    assert cli(["--runs", str(runs), "--failed"]) == 0
+    listed = capsys.readouterr().out
+    assert run_id in listed and "2 failed of 6 records" in listed
+
+
+def test_different_experiments_and_protocols_never_share_a_row(tmp_path):
+    """The shipped records plus a smoke run and an offline-protocol run of the default config:
+    every shipped row is unchanged, the extra runs get tables of their own."""
+    shipped, mixed = tmp_path / "shipped", tmp_path / "mixed"
+    records = [json.loads(p.read_text()) for p in sorted((RESULTS_DIR / "runs").glob("*.json"))]
+    for record in records:
+        write_record(record, shipped / "runs")
+        write_record(record, mixed / "runs")
+    (default,) = [r for r in records if r["meta"] == {**r["meta"], "sweep": None, "ablation": "none"}
+                  and r["meta"]["model"] == "motionmar" and r["seed"] == 0 and r["data"]["name"] == "synthetic"]  # fmt: skip
+    smoke = json.loads(json.dumps(default))
+    smoke["config"]["tokenizer"]["model"]["width"] = 64
+    smoke["meta"]["experiment"] = smoke["config"]["meta"]["experiment"] = "smoke"
+    offline = json.loads(json.dumps(default))
+    offline["config"]["eval"]["protocol"] = "offline"
+    for i, (extra, mpjpe) in enumerate(((smoke, 40.0), (offline, 50.0))):
+        extra.pop("comparable", None)
+        extra["id"] = f"29991231-00000{i}-train-extra"
+        extra["metrics"] = {**extra["metrics"], "mpjpe": mpjpe}
+        write_record(extra, mixed / "runs")
+    before, after = tables(shipped), tables(mixed)
+    for path in before.glob("*_*.md"):
+        assert (after / path.name).read_text() == path.read_text(), path.name
+    added = {p.name for p in after.glob("*_*.md")} - {p.name for p in before.glob("*_*.md")}
+    assert {"main_synthetic_smoke.md", "main_synthetic_quickstart-offline.md"} <= added
+    assert (
+        "| MotionMAR | ours, n=1 | 3.20 | 40.00" in (after / "main_synthetic_smoke.md").read_text()
+    )
+    assert "experiment smoke; protocol online" in (after / "main_synthetic_smoke.md").read_text()
+
+
+def test_records_of_one_experiment_with_another_config_get_a_row_of_their_own(tmp_path):
+    runs = tmp_path / "runs"
+    for seed, lr in ((0, 1e-3), (1, 1e-3), (2, 5e-3)):
+        record = json.loads(train(runs, seed=seed, mpjpe=2.0 + seed).read_text())
+        record["config"] = {
+            "seed": seed,
+            "generator": {"optim": {"lr": lr}, "fit": {"log_every": seed}},
+        }
+        (runs / f"{record['id']}.json").write_text(json.dumps(record))
+    rows = [
+        r for r in markdown_rows(tables(tmp_path) / "main_s1.md")[1:] if r[1].startswith("ours")
+    ]
+    assert (rows[0][0], rows[0][1]) == ("MotionMAR", "ours, n=2")  # log_every is not config
+    assert rows[1][0].startswith("MotionMAR [config ") and rows[1][1] == "ours, n=1"
 
 
 def test_efficiency_takes_params_from_records_and_speed_from_the_bench(tmp_path):
@@ -242,7 +293,7 @@ def test_markdown_and_latex_have_one_cell_per_column(tmp_path):
     runs = tmp_path / "runs"
     for ablation in ("none", "no_tmt", "two_scales", "raw_multiscale"):
         train(runs, ablation=ablation)
-    failed(runs, data="gorp")
+    train(runs, data="gorp")
     out = tables(tmp_path)
     stems = {p.stem for p in out.glob("*.md")} - {"README"}
     assert stems == {
@@ -252,6 +303,7 @@ def test_markdown_and_latex_have_one_cell_per_column(tmp_path):
         "appendix_s1",
         "efficiency_s1",
         "main_gorp",
+        "efficiency_gorp",
     }
     assert markdown_rows(out / "main_gorp.md")[0] == ["Method", "", "MPJPE [cm]", "MPJVE [cm/s]"]
     for stem in stems:

@@ -20,10 +20,11 @@ class Table:
     rows: list[list[str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)  # ours: method -> seeds
+    scope: str = ""  # a file-name suffix for an experiment other than the setting's main one
 
     @property
     def stem(self) -> str:
-        return f"{self.name}_{self.setting}"
+        return f"{self.name}_{self.setting}{self.scope}"
 
 
 def _fmt(mean: float, std: float = math.nan) -> str:
@@ -93,10 +94,16 @@ def build_table(
             deltas = [_delta(row[c], ours[c]) if c != "FPS" else "–" for c in columns]
             table.rows.append([method, "Δ ours − paper", *deltas])
     table.notes = _notes(setting, source, columns, compare, list(benches.values()))
-    for r in here[here["status"] != "ok"].itertuples():
-        error = one_line(r.error)
-        table.notes.append(f"Failed, not in the table: {r.id} ({r.method}, seed {r.seed}): {error}")
+    table.notes.insert(0, _shown(here))
     return table
+
+
+def _shown(here: pd.DataFrame) -> str:
+    """What the table's rows of ours are: the experiment(s) and protocol(s) they ran."""
+    trained = here[here["experiment"] != ""]
+    experiments = ", ".join(sorted(set(trained["experiment"]))) or "none (baselines only)"
+    protocols = ", ".join(sorted(set(here["protocol"]))) or "–"
+    return f"Ours: experiment {experiments}; protocol {protocols}."
 
 
 def one_line(text: str, limit: int = 160) -> str:
@@ -134,18 +141,54 @@ def _notes(setting: str, source: str, columns: list, compare: bool, benches: lis
 
 
 def plan(frame: pd.DataFrame, paper: pd.DataFrame, benches: dict | None = None) -> list[Table]:
-    """Every table the records call for: per setting the main comparison, then each paper table
-    with a record of a method of its own (a failed one too, so a sweep's gap shows; not for the
-    efficiency table, which a failed run has nothing to add to)."""
+    """Every table the finished records call for: per setting and experiment the main comparison,
+    then each paper table with a record of a method of its own. Records of different experiments
+    or protocols never share a table (:func:`scopes`); failed runs are in none."""
     order = {s: i for i, s in enumerate(PAPER_SETTINGS.values())}
-    settings = sorted(set(frame["setting"]), key=lambda s: (order.get(s, len(order)), s))
+    ok = frame[frame["status"] == "ok"]
+    settings = sorted(set(ok["setting"]), key=lambda s: (order.get(s, len(order)), s))
     tables = []
     for setting in settings:
-        here = frame[frame["setting"] == setting]
-        every, ok = set(here["method"]), set(here.loc[here["status"] == "ok", "method"])
-        specs = [
-            MAIN,
-            *(s for s in SPECS if set(s.wanted) & (ok if s.name == "efficiency" else every)),
-        ]
-        tables += [build_table(spec, setting, frame, paper, benches) for spec in specs]
+        for suffix, here in scopes(ok[ok["setting"] == setting]):
+            methods = set(here["method"])
+            specs = [MAIN, *(s for s in SPECS if set(s.wanted) & methods)]
+            for spec in specs:
+                table = build_table(spec, setting, here, paper, benches)
+                table.scope = suffix
+                if suffix:
+                    table.title += f" ({suffix[1:]})"
+                tables.append(table)
     return tables
+
+
+def scopes(here: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """One setting's records split by experiment and protocol, the most common first (its tables
+    keep the plain names; the others' are suffixed ``_<experiment>[-<protocol>]``). Baselines,
+    which have no experiment, join every scope. Within a scope a method whose records differ in
+    config (the comparability key) keeps its label for the most common config; the others are
+    rows of their own, labelled with their key."""
+    trained = here[here["experiment"] != ""]
+    if trained.empty:
+        return [("", here)]
+    sizes = trained.groupby(["experiment", "protocol"], sort=False).size()
+    ranked = sorted(sizes.index, key=lambda k: -sizes[k])  # stable: first seen wins a tie
+    out = []
+    for rank, (experiment, protocol) in enumerate(ranked):
+        mine = (here["experiment"] == experiment) & (here["protocol"] == protocol)
+        part = _by_config(here[mine | (here["experiment"] == "")])  # in the records' order
+        suffix = (
+            "" if rank == 0 else f"_{experiment}" + ("" if protocol == "online" else f"-{protocol}")
+        )
+        out.append((suffix, part))
+    return out
+
+
+def _by_config(part: pd.DataFrame) -> pd.DataFrame:
+    part = part.copy()
+    for method, rows in part[part["experiment"] != ""].groupby("method", sort=False):
+        keys = rows["key"].value_counts()
+        for key in keys.index[1:]:
+            part.loc[(part["method"] == method) & (part["key"] == key), "method"] = (
+                f"{method} [config {key[:6]}]"
+            )
+    return part

@@ -29,12 +29,13 @@ def describe(record: Mapping) -> dict | None:
             method = f"{label} (ours{'' if protocol == 'online' else f', {protocol}'})"
     else:
         return None
-    data = record.get("data") or (record.get("config") or {}).get("data") or {}
+    config = record.get("config") or {}
+    data = record.get("data") or config.get("data") or {}
     seed = record.get("seed")
     row = {
         "id": record["id"], "status": record.get("status", "ok"), "setting": setting_of(data),
         "method": method, "seed": "none" if seed is None else str(seed),
-        "error": record.get("error", ""),
+        "error": record.get("error", ""), **_experiment(record, config, data),
     }  # fmt: skip
     tracked = data.get("tracked_joints")  # a failed run's unresolved config may hold a string
     row["trackers"] = len(tracked) if isinstance(tracked, list) else 0
@@ -51,12 +52,36 @@ def describe(record: Mapping) -> dict | None:
     return row
 
 
+def _experiment(record: Mapping, config: Mapping, data: Mapping) -> dict[str, str]:
+    """What makes records comparable: the experiment (sizes), the protocol and the
+    comparability key (:func:`mmar.results.comparability_key`; ``""`` where a record has no
+    config, e.g. a baseline's, which is the same at any experiment)."""
+    from mmar.results import comparability_key
+    from mmar.utils import stable_hash
+
+    eval_config = config.get("eval") if isinstance(config.get("eval"), Mapping) else {}
+    protocol = record.get("protocol") or eval_config.get("protocol") or "online"
+    key = record.get("comparable")
+    if key is None and record["kind"] == "train" and config:
+        key = comparability_key(config, data.get("fingerprint"))
+    if record["kind"] == "evaluate":  # a baseline or a trained model scored by mmar evaluate
+        fields = ("predictor", "protocol", "gt_rotations", "split", "meta", "eval")
+        trained = record.get("predictor") == "trained"
+        key = stable_hash({k: record.get(k) for k in fields}) if trained else ""
+    experiment = (record.get("meta") or {}).get("experiment")
+    if not experiment:  # a baseline is the same at any experiment ("": it joins them all)
+        experiment = "" if record["kind"] == "evaluate" and not key else "unnamed"
+    return {"experiment": experiment, "protocol": protocol, "key": key or ""}
+
+
 def records_frame(records: list[Mapping]) -> pd.DataFrame:
-    """Every usable record; an ok rerun of a (setting, method, seed) replaces the older one."""
-    columns = ["id", "status", "setting", "method", "seed", "error", "trackers", *COLUMNS]
+    """Every usable record; an ok rerun of a (setting, method, seed) of one experiment replaces
+    the older one."""
+    columns = ["id", "status", "setting", "method", "seed", "error", "trackers",
+               "experiment", "protocol", "key", *COLUMNS]  # fmt: skip
     frame = pd.DataFrame([r for r in map(describe, records) if r is not None], columns=columns)
     ok = frame[frame["status"] == "ok"]
-    latest = ~ok.duplicated(["setting", "method", "seed"], keep="last")
+    latest = ~ok.duplicated(["setting", "method", "seed", "key"], keep="last")
     return pd.concat([ok[latest], frame[frame["status"] != "ok"]], ignore_index=True)
 
 

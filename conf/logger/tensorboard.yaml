@@ -1,2 +1,0 @@
-tensorboard:
-  _target_: lightning.pytorch.loggers.TensorBoardLogger
