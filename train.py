@@ -8,11 +8,13 @@ python train.py experiment=paper_s1 data.amass_root=/data/AMASS data.split_dir=/
 from __future__ import annotations
 
 import logging
+import signal
 import sys
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
 import mmar.config  # noqa: F401  (registers the resolvers and structured configs conf/ uses)
@@ -24,11 +26,32 @@ from mmar.results import failure_record
 log = logging.getLogger("mmar")
 
 
+STOPPED: dict[str, str] = {}  # the signal that stopped the job, for its record
+
+
+def _interrupt(signum, frame) -> None:
+    STOPPED["by"] = signal.Signals(signum).name
+    raise KeyboardInterrupt(STOPPED["by"])
+
+
 @hydra.main(config_path="conf", config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
     loggers = Loggers(cfg, output_dir(cfg))
+    for stop in (signal.SIGTERM, signal.SIGINT):  # a scheduler's stop is handled as Ctrl-C
+        signal.signal(stop, _interrupt)
     try:
         record = run(cfg, loggers)
+    except (KeyboardInterrupt, SIGTERMException, SystemExit) as error:
+        # Lightning ends an interrupted fit with exit(1): that is an interruption too
+        if isinstance(error, SystemExit) and not STOPPED and error.code in (0, None):
+            raise
+        reason = f"stopped by {STOPPED.get('by', type(error).__name__)}"
+        record = failure_record(cfg, KeyboardInterrupt(reason), status="interrupted")
+        loggers.close(exit_code=1)
+        log.error(
+            "interrupted (rerun to resume from the stage's checkpoint); record: %s", record["path"]
+        )
+        sys.exit(130)
     except ConfigError as error:  # found before any work: nothing ran, so no record
         loggers.close(exit_code=1)
         log.error("config error: %s", error)

@@ -128,6 +128,7 @@ def run_stage(
         if entry.done:
             log.info("stage %s: reusing %s", name, entry.path)
             return StageRun(entry, True, 0.0, entry.info.get("parameters", 0))
+        log.info("stage %s: training, %d epochs (%s)", name, fit["epochs"], entry.path)
         started = time.perf_counter()
         L.seed_everything(cfg.seed, workers=True)
         upstream = {u: runs[u].entry.load() for u in spec.upstream}
@@ -137,6 +138,7 @@ def run_stage(
         trainer = make_trainer(entry, cfg.trainer, fit, loggers(name), progress=cfg.progress)
         fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer)
         seconds = time.perf_counter() - started
+        log.info("stage %s: trained in %.0f s", name, seconds)
         parameters = trainable_parameters(module)
         entry.save(
             module.export(), {"parameters": parameters, "seconds": seconds, "epochs": fit["epochs"]}

@@ -33,7 +33,8 @@ def print_record(record: Mapping[str, Any]) -> None:
         f"{name} {_provenance(stage)}" for name, stage in record.get("stages", {}).items()
     )
     console.print(f"stages: {stages}; total {record['timings']['total']:.0f} s")
-    console.print(f"record: {record['path']}")
+    # never wrapped: a cluster log's path must paste whole
+    console.print(f"record: {record['path']}", soft_wrap=True, overflow="ignore", crop=False)
 
 
 def _provenance(stage: dict) -> str:

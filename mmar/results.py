@@ -160,8 +160,9 @@ def train_record(
     return record
 
 
-def failure_record(cfg, error: BaseException) -> dict:
-    """The record of a job that failed: its config and the error, so a sweep's table shows the gap."""
+def failure_record(cfg, error: BaseException, status: str = "failed") -> dict:
+    """The record of a job that failed (or was ``interrupted``): its config and the error, so a
+    sweep's gap shows (``mmar tables --failed``)."""
     import traceback
 
     from omegaconf import OmegaConf
@@ -170,7 +171,7 @@ def failure_record(cfg, error: BaseException) -> dict:
     from mmar.utils import plain
 
     record = new_record(
-        "train", run_label(cfg), status="failed", meta=plain(cfg.meta), seed=int(cfg.seed),
+        "train", run_label(cfg), status=status, meta=plain(cfg.meta), seed=int(cfg.seed),
         error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc(),
         metrics={}, config=OmegaConf.to_container(cfg, resolve=False),
     )  # fmt: skip

@@ -121,6 +121,21 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert (entry / "model.pt").is_file()
 
 
+@pytest.mark.slow
+def test_sigterm_writes_an_interrupted_record_and_exits_non_zero(tmp_path):
+    job = _train(tmp_path, *TINY, "tokenizer.fit.epochs=200", "hydra.run.dir=out",
+                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    stages = tmp_path / "cache" / "stages" / "tokenizer"
+    deadline = time.monotonic() + 300
+    while not list(stages.glob("*/checkpoints/last.ckpt")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    job.send_signal(signal.SIGTERM)
+    output, _ = job.communicate(timeout=120)
+    assert job.returncode == 130, output
+    (record,) = records(tmp_path)
+    assert record["status"] == "interrupted" and "SIGTERM" in record["error"], record["error"]
+
+
 def test_records_are_strict_json_with_what_tables_need(tmp_path):
     record = run(
         compose("train", [*TINY, "stages=[tokenizer,generator]", *job_overrides(tmp_path)])

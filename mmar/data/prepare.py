@@ -235,9 +235,17 @@ def _run(
 
 def cli(argv: list[str]) -> int:
     """``mmar prepare [hydra overrides]``, e.g. ``data=amass_s1 data.amass_root=/data/AMASS``."""
+    import argparse
+
     from mmar.config import compose
 
-    cfg = compose("train", argv)
+    parser = argparse.ArgumentParser(
+        prog="mmar prepare",
+        description="Prepare a data protocol's store in the cache (skipped when it is up to date).",
+        epilog="e.g. mmar prepare data=amass_s1 data.amass_root=/data/AMASS data.split_dir=/data/protocols",
+    )
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides (data=..., data.*=...)")
+    cfg = compose("train", parser.parse_args(argv).overrides)
     store = prepare(cfg.data, cfg.paths.cache_dir, cfg.prepare.workers, progress=True)
     m = store.manifest
     print(f"store: {store.path}")
