@@ -8,6 +8,7 @@ python train.py experiment=paper_s1 data.amass_root=/data/AMASS data.split_dir=/
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 
@@ -61,9 +62,12 @@ def main(cfg: DictConfig) -> float | None:
     except Exception as error:
         record = failure_record(cfg, error)
         loggers.close(exit_code=1)
-        log.exception("job failed; record: %s", record["path"])
-        if HydraConfig.get().mode != RunMode.MULTIRUN:
-            raise  # a single run fails loudly; in a sweep the other jobs go on
+        # one line; the traceback is in the record (and printed with HYDRA_FULL_ERROR=1)
+        log.error("job failed: %s: %s; record: %s", type(error).__name__, error, record["path"])
+        if HydraConfig.get().mode != RunMode.MULTIRUN:  # in a sweep the other jobs go on
+            if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                raise
+            sys.exit(1)
         return None
     print_record(record)
     return record["metrics"].get("mpjpe")

@@ -24,7 +24,7 @@ from torch import nn
 
 from mmar.data.datamodule import MotionDataModule
 from mmar.data.prepare import prepare
-from mmar.data.store import MotionStore
+from mmar.data.store import MotionStore, StoreError
 from mmar.families import Family, StageSpec, get_family
 from mmar.loggers import Loggers, cache_root
 from mmar.stage_cache import StageEntry, locked, stage_entry
@@ -241,7 +241,10 @@ def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
     family = check_config(cfg)
 
     timings = {}
-    store = prepare(cfg.data, cache_root(cfg), cfg.prepare.workers, progress=cfg.progress)
+    try:
+        store = prepare(cfg.data, cache_root(cfg), cfg.prepare.workers, progress=cfg.progress)
+    except StoreError as error:  # the data cannot be prepared at all: nothing to record
+        raise ConfigError(str(error)) from None
     timings["prepare"] = time.perf_counter() - started
     runs: dict[str, StageRun] = {}
     if cfg.weights.source == "official":  # imported: nothing to train

@@ -28,7 +28,7 @@ from mmar.data.amass import SequenceError, load_sequence
 from mmar.data.body_model import skeleton_from_model_file
 from mmar.data.features import MotionFeatures, compute_features
 from mmar.data.sources import ResolvedSource, resolve_source
-from mmar.data.store import MANIFEST, STORE_VERSION, MotionStore, write_split
+from mmar.data.store import MANIFEST, STORE_VERSION, MotionStore, StoreError, write_split
 from mmar.paths import cache_dir as default_cache_dir
 from mmar.utils import atomic_write, plain, stable_hash, write_json
 
@@ -172,8 +172,11 @@ def prepare(
 
     done.update(_run(tasks, skeleton, tracked, workers, progress, source.reader))
     failures = [r for r in done.values() if not r["ok"]]
-    for failure in failures:
+    _check_found(source, done, store)
+    for failure in failures[:SHOWN]:
         log.warning("skipped %s: %s", failure["file"], failure["error"])
+    if len(failures) > SHOWN:
+        log.warning("... and %d more skipped (%s)", len(failures) - SHOWN, store / "report.json")
 
     counts, sources = {}, {}
     for split, names in source.lists.splits.items():
@@ -197,6 +200,24 @@ def prepare(
     if not keep_parts:
         shutil.rmtree(store / "parts", ignore_errors=True)
     return MotionStore.open(store)
+
+
+SHOWN = 5  # failures named one by one; the rest are counted (all are in report.json)
+
+
+def _check_found(source: ResolvedSource, done: Mapping, store: Path) -> None:
+    """A split none of whose listed files exists means the root is wrong, not that every file is
+    bad: say so once, and leave no store behind."""
+    for split, names in source.lists.splits.items():
+        missing = [n for n in names if "not found" in str(done[(split, n)].get("error", ""))]
+        if names and len(missing) == len(names):
+            shutil.rmtree(store, ignore_errors=True)
+            first = ", ".join(missing[:3])
+            raise StoreError(
+                f"{source.root}: none of the {len(names)} files the {split} split lists is there "
+                f"(first: {first}); point the data's root (e.g. data.amass_root) at the folder "
+                "that holds them"
+            )
 
 
 def _load_part(path: Path) -> dict[str, np.ndarray]:

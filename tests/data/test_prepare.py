@@ -114,3 +114,26 @@ def test_amass_source_with_split_lists(tmp_path):
         store = prepare(data, tmp_path / "cache", workers=1, progress=False)
     assert store.manifest["variant"] == {"train": "custom (1)", "test": "custom (1)"}
     assert store.manifest["protocol"] == "S3"
+
+
+def test_a_split_with_none_of_its_files_names_the_root_and_leaves_no_store(folder, tmp_path):
+    from mmar.data.store import StoreError
+
+    for name in NAMES["train"]:
+        (tmp_path / "raw" / name).unlink()
+    with pytest.raises(
+        StoreError, match=r"raw: none of the 5 files the train split lists is there"
+    ):
+        prepare(folder, tmp_path / "cache", workers=1, progress=False)
+    assert not list((tmp_path / "cache").rglob("manifest.json"))
+    assert not [p for p in (tmp_path / "cache").rglob("*") if p.suffix == ".npz"]
+
+
+def test_many_failures_are_counted_not_listed(folder, tmp_path, caplog):
+    missing = [f"A/m/missing{i}_poses.npz" for i in range(12)]
+    (tmp_path / "raw" / "splits" / "train.txt").write_text("\n".join([*NAMES["train"], *missing]))
+    with caplog.at_level("WARNING", logger="mmar.data.prepare"):
+        store = prepare(folder, tmp_path / "cache", workers=1, progress=False)
+    lines = [r.getMessage() for r in caplog.records if r.name == "mmar.data.prepare"]
+    assert len(lines) == prep.SHOWN + 1 and "and 7 more skipped" in lines[-1]
+    assert len(json.loads((store.path / "report.json").read_text())["failures"]) == 12
