@@ -3,11 +3,43 @@ user sets WANDB_MODE), and the job's label and log folder."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
+from lightning.pytorch.loggers import WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 from mmar.paths import cache_dir as default_cache_dir
+
+# what a shared W&B config must not carry: one machine's folders
+MACHINE = ("paths", "hydra")
+
+
+class StageWandbLogger(WandbLogger):
+    """One stage's view of the job's W&B run: metrics as ``<stage>/<name>`` on the stage's own
+    step axis ``<stage>/step`` (every stage restarts at step 0), hyper-parameters under
+    ``<stage>`` in the run's config (a later stage never overwrites an earlier one's)."""
+
+    LOGGER_JOIN_CHAR = "/"
+
+    def __init__(self, stage: str, **options):
+        super().__init__(prefix=stage, **options)
+        self.stage = stage
+        self.experiment.define_metric(f"{stage}/step")
+        self.experiment.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
+
+    def log_hyperparams(self, params: Mapping[str, Any] | Any) -> None:
+        params = dict(params) if isinstance(params, Mapping) else vars(params)
+        self.experiment.config.update({self.stage: params}, allow_val_change=True)
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        named = {f"{self.stage}/{k}": v for k, v in metrics.items() if k != "epoch"}
+        if "epoch" in metrics:
+            named[f"{self.stage}/epoch"] = metrics["epoch"]
+        if step is not None:
+            named[f"{self.stage}/step"] = step
+        self.experiment.log(named)
 
 
 class Loggers:
@@ -22,7 +54,7 @@ class Loggers:
         loggers = []
         for name, spec in (self.cfg.get("logger") or {}).items():
             if name == "wandb":
-                loggers.append(instantiate(spec, experiment=self.wandb(), prefix=stage))
+                loggers.append(StageWandbLogger(stage, experiment=self.wandb()))
             else:
                 loggers.append(instantiate(spec, save_dir=str(self.output_dir), name=stage))
         return loggers
@@ -35,13 +67,29 @@ class Loggers:
             import wandb
 
             os.environ.setdefault("WANDB_MODE", "offline")
-            spec = self.cfg.logger.wandb
+            spec, meta = self.cfg.logger.wandb, self.cfg.meta
+            config = OmegaConf.to_container(self.cfg, resolve=True)
+            tags = [str(self.cfg.data.name), str(meta.model), str(meta.ablation), str(meta.recipe)]
             self.wandb_run = wandb.init(
-                project=spec.get("project", "mmar"), group=spec.get("group"), dir=str(self.output_dir),
-                name=run_label(self.cfg), config=OmegaConf.to_container(self.cfg, resolve=True),
-                reinit="finish_previous",
+                project=spec.get("project", "mmar"), group=spec.get("group") or sweep_group(),
+                job_type=meta.experiment or None, tags=tags, dir=str(self.output_dir),
+                name=run_label(self.cfg, experiment=True), reinit="finish_previous",
+                config={k: v for k, v in config.items() if k not in MACHINE},
             )  # fmt: skip
         return self.wandb_run
+
+    def stage_done(self, stage: str, parameters: int, trained_in: str | None) -> None:
+        """A stage's parameter count, and for a cached stage where it was trained (its curves are
+        in that job's run)."""
+        if self.wandb_run is not None:
+            self.wandb_run.summary[f"{stage}/parameters"] = parameters
+            if trained_in:
+                self.wandb_run.summary[f"{stage}/trained_in"] = trained_in
+
+    def run_reference(self) -> str | None:
+        """Where this job's W&B run is (a cached stage's entry keeps it)."""
+        run = self.wandb_run
+        return None if run is None else f"{run.dir} ({run.project}/{run.id})"
 
     def final(self, record: dict) -> None:
         """The test metrics as a W&B summary and table, then close the run."""
@@ -64,11 +112,22 @@ class Loggers:
             self.wandb_run = None
 
 
-def run_label(cfg: DictConfig) -> str:
+def run_label(cfg: DictConfig, experiment: bool = False) -> str:
+    """``<data>-<model>-<ablation>-seed<n>`` (records); with ``experiment`` the experiment too
+    (W&B names, where smoke, quickstart and paper runs must differ)."""
     meta = cfg.meta
-    return "-".join(
-        str(x) for x in (cfg.data.name, meta.model, meta.ablation, f"seed{cfg.seed}") if x
-    )
+    parts = (cfg.data.name, meta.experiment if experiment else None, meta.model, meta.ablation)
+    return "-".join(str(x) for x in (*parts, f"seed{cfg.seed}") if x)
+
+
+def sweep_group() -> str | None:
+    """A plain ``-m`` sweep's group: its Hydra sweep folder's name (None outside a multirun)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+        return None
+    return Path(HydraConfig.get().sweep.dir).name
 
 
 def output_dir(cfg: DictConfig) -> Path:

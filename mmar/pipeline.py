@@ -127,7 +127,11 @@ def run_stage(
     with locked(entry):
         if entry.done:
             log.info("stage %s: reusing %s", name, entry.path)
-            return StageRun(entry, True, 0.0, entry.info.get("parameters", 0))
+            info = entry.info
+            loggers.stage_done(
+                name, info.get("parameters", 0), info.get("wandb_run") or str(entry.path)
+            )
+            return StageRun(entry, True, 0.0, info.get("parameters", 0))
         log.info("stage %s: training, %d epochs (%s)", name, fit["epochs"], entry.path)
         started = time.perf_counter()
         L.seed_everything(cfg.seed, workers=True)
@@ -140,9 +144,9 @@ def run_stage(
         seconds = time.perf_counter() - started
         log.info("stage %s: trained in %.0f s", name, seconds)
         parameters = trainable_parameters(module)
-        entry.save(
-            module.export(), {"parameters": parameters, "seconds": seconds, "epochs": fit["epochs"]}
-        )
+        info = {"parameters": parameters, "seconds": seconds, "epochs": fit["epochs"]}
+        entry.save(module.export(), {**info, "wandb_run": loggers.run_reference()})
+        loggers.stage_done(name, parameters, None)
     return StageRun(entry, cached=False, seconds=seconds, parameters=parameters)
 
 

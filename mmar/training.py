@@ -13,7 +13,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 
 from mmar.stage_cache import StageEntry
 
@@ -54,7 +54,8 @@ def make_trainer(
         gradient_clip_val=fit.get("grad_clip"),
         check_val_every_n_epoch=int(fit.get("val_every") or 1),
         logger=list(loggers) if loggers else False,
-        callbacks=[checkpoint, *callbacks],
+        # the learning rate beside the losses, wherever they are logged
+        callbacks=[checkpoint, *([LearningRateMonitor("step")] if loggers else []), *callbacks],
         default_root_dir=entry.path,
         enable_progress_bar=progress,
         enable_model_summary=False,

@@ -3,6 +3,7 @@ run, and the records it writes."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -109,12 +110,8 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert again.returncode == 0, output
     log = (tmp_path / "out2" / "train.log").read_text()
     assert "resuming from" in log and "last.ckpt" in log
-    epochs = [
-        int(line.split(",")[0])
-        for line in (tmp_path / "out2" / "tokenizer" / "version_0" / "metrics.csv")
-        .read_text()
-        .splitlines()[1:]
-    ]
+    with open(tmp_path / "out2" / "tokenizer" / "version_0" / "metrics.csv") as rows:
+        epochs = [int(row["epoch"]) for row in csv.DictReader(rows) if row["epoch"]]
     assert min(epochs) > 0, "the rerun started again from the first epoch"
     (record,) = records(tmp_path)
     assert record["status"] == "ok" and not record["stages"]["tokenizer"]["cached"]
@@ -168,8 +165,12 @@ def test_wandb_runs_offline_and_logs_every_stage(tmp_path, monkeypatch):
     (offline,) = (tmp_path / "out" / "wandb").glob("offline-run-*")
     (history,) = offline.glob("*.wandb")
     logged = history.read_bytes()
-    for key in ("tokenizer-train/loss", "generator-train/loss", "test/per_sequence", "test/mpjpe"):
+    for key in ("tokenizer/train/loss", "generator/train/loss", "tokenizer/step", "generator/step",
+                "lr-AdamW", "tokenizer/parameters", "test/per_sequence", "test/mpjpe",
+                "synthetic-smoke-motionmar-none-seed0", "smoke"):  # fmt: skip
         assert key.encode() in logged, key
+    assert b"tokenizer-train/loss" not in logged  # one namespace per stage, not a prefix
+    assert str(tmp_path / "cache").encode() not in logged  # no machine paths in the config
 
 
 def test_cmu_clips_end_to_end(tmp_path, cmu_dir):
