@@ -1,6 +1,6 @@
 # The whole pipeline for one configuration: prepare -> the model family's stages (MotionMAR:
 # tokenizer -> generator -> refiner) -> online test evaluation -> one results record. A stage's
-# defaults are its section dataclass (the released S1 setting, DESIGN.md §7; mmar/stages/*.py,
+# defaults are its section dataclass (the released S1 setting, docs/model.md; mmar/stages/*.py,
 # listed by mmar/families); conf/model/<family>.yaml and its conf/model/<family>/<experiment>.yaml
 # carry only what differs, then `experiment`, `recipe` and `ablation` override them.
 defaults:

@@ -1,4 +1,4 @@
-"""The tracker layout every layer agrees on (DESIGN.md §5), below both ``data`` and ``models``.
+"""The tracker layout every layer agrees on (docs/conventions.md), below both ``data`` and ``models``.
 
 One tracker's 18 feature values, in order: its global rotation in 6D, its rotational velocity
 ``R_{t-1}^T R_t`` in 6D, its world position and its per-frame position difference. Device

@@ -1,4 +1,4 @@
-"""Training losses shared by the stages (DESIGN.md §7).
+"""Training losses shared by the stages (docs/model.md).
 
 Every term is a SmoothL1 (Huber, ``beta = 1``) mean, as in the released training code. Motion
 tensors are ``[B, T, 22, C]`` (time on dim 1); tracker features are ``[B, T, J, 18]`` with the world
@@ -111,7 +111,7 @@ def hand_alignment(
     return smooth_l1(aligned[..., list(GROUPS["hands"]), :], tracked[..., wrists, :])
 
 
-# --- the refiner's terms (DESIGN.md §7, MRN) ---------------------------------------------------
+# --- the refiner's terms (docs/model.md, MRN) ---------------------------------------------------
 
 # Just under 1: asin's gradient is infinite at 1 (rotations pi apart); the angle so capped is off
 # by at most 3e-3 rad, and only there.

@@ -1,4 +1,4 @@
-"""Where mmar keeps what it computes: one absolute cache shared by every job (DESIGN.md §9)."""
+"""Where mmar keeps what it computes: one absolute cache shared by every job (docs/contributing.md)."""
 
 from __future__ import annotations
 

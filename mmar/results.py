@@ -1,4 +1,4 @@
-"""Results records: one JSON file per finished run under ``results/runs/`` (DESIGN.md §9).
+"""Results records: one JSON file per finished run under ``results/runs/`` (docs/contributing.md).
 
 A record is a plain dict with at least ``id``, ``kind`` (``evaluate``, ``train``, ...), ``created``,
 ``versions`` and ``git_commit``; :func:`new_record` fills those, the caller adds the rest. Records

@@ -1,4 +1,4 @@
-"""Content-addressed stage cache (DESIGN.md §9).
+"""Content-addressed stage cache (docs/contributing.md).
 
 A trained stage lives in ``<cache>/stages/<name>/<key>/`` where ``key`` hashes everything that
 determines its weights: its own config without the cadence of validation, logging and

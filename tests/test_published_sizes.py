@@ -44,7 +44,7 @@ def test_the_counted_motionmar_is_the_papers_42_36_m():
 
 
 def test_the_s1_tokenizer_is_26_4_m():
-    # DESIGN.md §7: width 512, 4 + 4 layers, 1024 x 64, J = 3 (the release's file holds one more
+    # docs/model.md: width 512, 4 + 4 layers, 1024 x 64, J = 3 (the release's file holds one more
     # unused phi conv: 26,361,220)
     assert parameters(paper("experiment=paper_s1"), "tokenizer") == 26_348_868
 

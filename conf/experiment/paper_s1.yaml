@@ -1,5 +1,5 @@
 # @package _global_
-# S1 at the published sizes (DESIGN.md §7; the values of conf/train.yaml and conf/model/motionmar
+# S1 at the published sizes (docs/model.md; the values of conf/train.yaml and conf/model/motionmar
 # are the release's S1 setting): AMASS S1, head + wrist trackers, one GPU with mixed precision.
 # Stage schedules: tokenizer 60 epochs x 500 windows per sequence, MAN 500 x 1000, MRN 200 epochs.
 defaults:

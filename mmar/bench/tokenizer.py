@@ -3,7 +3,7 @@
 A step is what training does per batch: the forward pass, every loss term at the release's weights
 (FK included), the backward pass and an AdamW step, on random windows of the right shapes (speed does
 not depend on the values). A few warm-up steps come first; the figure is the median of the timed
-steps. ``tiny`` is the test-sized preset, ``s1`` the published one (DESIGN.md §7).
+steps. ``tiny`` is the test-sized preset, ``s1`` the published one (docs/model.md).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Rotation conversions, backed by roma, in the convention of AvatarPoser / AGRoL / MotionMAR.
 
 The 6D representation is the first two **columns** of the rotation matrix, column after column:
-``[R00, R10, R20, R01, R11, R21]`` (DESIGN.md §4). pytorch3d's 6D takes rows instead; mixing the two
+``[R00, R10, R20, R01, R11, R21]`` (docs/conventions.md). pytorch3d's 6D takes rows instead; mixing the two
 silently transposes every rotation, so everything in mmar goes through these functions.
 """
 

@@ -1,7 +1,7 @@
 """The 22-joint SMPL body skeleton, its named joint groups and batched forward kinematics.
 
 Every protocol in this field (AvatarPoser, AGRoL, SAGE, MotionMAR) poses all sequences with one
-fixed rest skeleton, the male SMPL-H model with zero betas (DESIGN.md §4), so ground truth is FK of
+fixed rest skeleton, the male SMPL-H model with zero betas (docs/conventions.md), so ground truth is FK of
 that skeleton. The built-in rest joints below are ``J_regressor @ v_template`` of the SMPL male model
 (``../shared/reference/skeleton.md``; four public sources agree, and its pelvis equals SMPL-H male's
 to 4e-8 m). With the user's ``smplh/male/model.npz`` use :func:`mmar.data.body_model.skeleton_from_model_file` instead.
@@ -49,7 +49,7 @@ PARENTS: tuple[int, ...] = (
 NUM_JOINTS = len(JOINT_NAMES)
 JOINT_INDEX: Mapping[str, int] = MappingProxyType({n: i for i, n in enumerate(JOINT_NAMES)})
 
-# Named index sets; the metric joint sets (DESIGN.md §5) and the tracker sets come from here.
+# Named index sets; the metric joint sets (docs/conventions.md) and the tracker sets come from here.
 GROUPS: Mapping[str, tuple[int, ...]] = MappingProxyType(
     {
         "all": tuple(range(NUM_JOINTS)),

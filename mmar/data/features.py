@@ -1,4 +1,4 @@
-"""Per-sequence features, exactly as the published recipe (DESIGN.md §4).
+"""Per-sequence features, exactly as the published recipe (docs/conventions.md).
 
 From local axis-angle poses and root translation at 60 fps: FK of the protocol skeleton gives global
 rotations and world positions; frame 0 is dropped everywhere because it has no velocity.

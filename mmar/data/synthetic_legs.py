@@ -1,6 +1,6 @@
 """Legs of the synthetic body: the gait cycle, leg inverse kinematics and placement on the floor.
 
-Conventions (DESIGN.md §4): SMPL body axes, Y up, +Z forward, +X the subject's left; ``R_x``
+Conventions (docs/conventions.md): SMPL body axes, Y up, +Z forward, +X the subject's left; ``R_x``
 negative flexes a hip, positive bends a knee backwards and points the toes down. Leg targets live
 in the *heading frame* (the body frame turned only by the walking direction), relative to the root,
 and are solved for the true rest bones of the protocol skeleton, so planted feet land exactly

@@ -5,7 +5,7 @@ rotations); a real method only ever sees the trackers. A predictor with ``uses_t
 called as ``predictor(trackers_windows, targets_windows)``: that is how the ground-truth baseline
 checks the protocol end to end (:mod:`mmar.eval.baselines`).
 
-- **Online** (MotionMAR, SAGE; DESIGN.md §6): the sequence is front-padded with ``W - 1`` copies of
+- **Online** (MotionMAR, SAGE; docs/conventions.md): the sequence is front-padded with ``W - 1`` copies of
   frame 0 and output frame ``i`` is the last frame of the window that ends at input frame ``i``, so
   it never sees a later frame, whatever the predictor does inside its window.
 - **Offline** (AGRoL): consecutive non-overlapping windows; the last window is the final ``W``

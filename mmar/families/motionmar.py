@@ -1,4 +1,4 @@
-"""MotionMAR: TMT tokenizer -> MAN with SAC -> MRN (DESIGN.md §7)."""
+"""MotionMAR: TMT tokenizer -> MAN with SAC -> MRN (docs/model.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Scale-Aware Control (SAC): the trackers aligned to every temporal scale of MAN (DESIGN.md §7).
+"""Scale-Aware Control (SAC): the trackers aligned to every temporal scale of MAN (docs/model.md).
 
 The trackers of a window are embedded (Linear over the joint-major ``J * 18`` values) and passed
 through two temporal convolutions; the features are then resampled linearly to each scale's length
@@ -6,7 +6,7 @@ and added to that scale's token inputs, so a token at a coarse scale sees the tr
 temporal resolution. The AdaLN condition is a learned start token plus the mean over all ``L``
 scale-aligned positions (scales weigh by their length, 5:10:20).
 
-Modes (the published model and two ablations of DESIGN.md §8):
+Modes (the published model and two ablations of docs/model.md):
 
 - ``latent`` (published): resample the convolutional features.
 - ``raw`` (``raw_multiscale``): resample the raw tracker signals to each scale, then run the same

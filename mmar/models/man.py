@@ -1,4 +1,4 @@
-"""Motion Autoregressive Network (MAN): next-scale prediction of motion tokens (DESIGN.md §7).
+"""Motion Autoregressive Network (MAN): next-scale prediction of motion tokens (docs/model.md).
 
 A VAR-style GPT-2 transformer over the ``L = sum(t_k)`` token positions of all scales, conditioned
 through AdaLN on the SAC condition. Sequence layout in block mode, scales (5, 10, 20), L = 35:

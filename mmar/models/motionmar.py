@@ -4,7 +4,7 @@
 (:mod:`mmar.eval.protocol`): ``predictor(trackers [N, 20, J, 18]) -> [N, 20, 22, 6]``. Each window is
 generated scale by scale with MAN's KV cache, then ``f_hat`` and the window's trackers go through
 the frozen decoder. The pipeline evaluates with it, and the refiner stage makes its training inputs
-with it (DESIGN.md §7: frozen MAN and decoder in eval mode, test decoding settings).
+with it (docs/model.md: frozen MAN and decoder in eval mode, test decoding settings).
 
 :class:`Decoding` holds the test decoding settings (the config's ``eval.decoding``); the
 release decodes S1 softly with ``tau = 2.75`` and no guidance.

@@ -1,4 +1,4 @@
-"""Multi-scale residual quantiser over time: the token pyramid of the TMT VQ-VAE (DESIGN.md §7).
+"""Multi-scale residual quantiser over time: the token pyramid of the TMT VQ-VAE (docs/model.md).
 
 For each scale ``t_k`` (coarse to fine, the last one is the window ``T``) the residual of the
 encoder output is resampled to ``t_k`` frames, matched to the nearest entry of ONE codebook shared

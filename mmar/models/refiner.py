@@ -1,4 +1,4 @@
-"""Motion Refinement Network (MRN, DESIGN.md §7): a GRU that corrects a decoded motion sequence.
+"""Motion Refinement Network (MRN, docs/model.md): a GRU that corrects a decoded motion sequence.
 
 ``theta [B, T, 22, 6]`` (the 6D rotations the tokenizer decoded, one frame per online window) is
 flattened to ``[B, T, 132]`` and run through a ``layers``-deep GRU (dropout between layers) and a

@@ -1,4 +1,4 @@
-"""The TMT VQ-VAE (DESIGN.md §7): a motion window to a multi-scale token pyramid and back.
+"""The TMT VQ-VAE (docs/model.md): a motion window to a multi-scale token pyramid and back.
 
 Encoder: Linear(22 * 6 -> width) + sine positions -> ``enc_layers`` Transformer layers -> LayerNorm
 -> bias-free Linear(width -> width) -> Linear(width -> code_dim). The multi-scale quantiser

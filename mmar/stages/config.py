@@ -92,7 +92,7 @@ class LossWeights:
 
 class WarmupHoldDecayLR(torch.optim.lr_scheduler.LambdaLR):
     """Linear from ``warmup_start`` to 1 over ``warmup_epochs``, 1 for ``hold_fraction`` of the
-    remaining steps, then linear down to ``final_factor`` at the last step (DESIGN.md §7)."""
+    remaining steps, then linear down to ``final_factor`` at the last step (docs/model.md)."""
 
     per_step = True  # stepped every optimizer step; built with the run's step count
 

@@ -1,4 +1,4 @@
-"""Stage 2: training MAN (with SAC) to predict the frozen tokenizer's token pyramid (DESIGN.md §7).
+"""Stage 2: training MAN (with SAC) to predict the frozen tokenizer's token pyramid (docs/model.md).
 
 Each training window is tokenised on the fly by the frozen tokenizer; MAN sees the trackers and,
 by teacher forcing, the cumulative ``f_hat`` of the coarser scales, and predicts every scale's

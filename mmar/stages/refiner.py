@@ -1,4 +1,4 @@
-"""Stage 3: training the MRN on the frozen MotionMAR predictor's decoded motion (DESIGN.md §7).
+"""Stage 3: training the MRN on the frozen MotionMAR predictor's decoded motion (docs/model.md).
 
 Inputs. The release generates the MRN's inputs anew every epoch: a random 500-frame clip of each
 training sequence, every one of its 481 sliding 20-frame windows (no front padding) through the

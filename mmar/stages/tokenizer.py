@@ -1,4 +1,4 @@
-"""Stage 1: training the TMT VQ-VAE (DESIGN.md §7) on random 20-frame windows.
+"""Stage 1: training the TMT VQ-VAE (docs/model.md) on random 20-frame windows.
 
 Loss = ``rec`` x 6D reconstruction (the root weighted by ``root_weight``) + ``velocity`` x 6D
 velocity + ``local_joints`` x root-relative FK joints + ``hands`` x wrists of the head-aligned
@@ -8,7 +8,7 @@ release's; the paper states ``rec 1, vq 0.25, local_joints 5, hands 5`` with no 
 unweighted root (``velocity: 0, root_weight: 1``). A term whose weight is 0 is not computed.
 
 Validation reconstructs whole sequences from consecutive non-overlapping windows (the offline
-protocol, DESIGN.md §6) and scores them with every published metric (``val/mpjpe``, ...), the body
+protocol, docs/conventions.md) and scores them with every published metric (``val/mpjpe``, ...), the body
 placed by FK of the prediction with its head on the head tracker.
 """
 

@@ -1,6 +1,6 @@
 # @package _global_
 # MotionMAR on S2 as released: the tokenizer's learning rate (2e-4) and epochs (100), decoding tau
-# 1.0, and the MRN loss weights of S2/S3 (DESIGN.md §7). The tokenizer milestones for 100 epochs
+# 1.0, and the MRN loss weights of S2/S3 (docs/model.md). The tokenizer milestones for 100 epochs
 # are not published: [30, 50] is kept (our interpretation).
 tokenizer:
   optim:

@@ -53,7 +53,7 @@ CMU_MAP: Mapping[str, str | None] = MappingProxyType(
 )  # fmt: skip
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # +90 deg about X
 FEET = tuple(JOINT_INDEX[n] for n in ("left_ankle", "right_ankle", "left_foot", "right_foot"))
-_REST = np.asarray(SMPL_MALE_REST_JOINTS)  # the protocol skeleton (DESIGN.md §4)
+_REST = np.asarray(SMPL_MALE_REST_JOINTS)  # the protocol skeleton (docs/conventions.md)
 
 
 def euler_to_rotmat(axes: str, degrees: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The published evaluation metrics as torchmetrics, aggregated the published way.
 
-The published number is the mean over test sequences of each sequence's mean error (DESIGN.md §5),
+The published number is the mean over test sequences of each sequence's mean error (docs/conventions.md),
 not a mean over all frames, so every update is tied to a sequence. The states are cat-lists of one
 ``(sequence key, error sum, term count)`` per update and :meth:`SequenceMetric.compute` groups them
 by sequence: they sync under DDP by plain concatenation, provided each sequence is scored by one

@@ -1,4 +1,4 @@
-"""The published evaluation metrics (DESIGN.md §5), one sequence at a time.
+"""The published evaluation metrics (docs/conventions.md), one sequence at a time.
 
 A sequence is ``pred_positions, gt_positions [T, 22, 3]`` (world joint positions, metres) and
 ``pred_aa, gt_aa [T, 22, 3]`` (local axis-angle rotations, joint 0 = global root orientation). Each
