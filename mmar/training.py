@@ -13,7 +13,12 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import (
+    Callback,
+    LearningRateMonitor,
+    ModelCheckpoint,
+    TQDMProgressBar,
+)
 
 from mmar.stage_cache import StageEntry
 
@@ -27,6 +32,20 @@ def stage_precision(trainer: Mapping[str, Any], fit: Mapping[str, Any]) -> str:
     """The stage's own ``fit.precision`` where it sets one (the release trains its VQ-VAE in
     float32 under any trainer), else the trainer's."""
     return str(fit.get("precision") or trainer.get("precision", "32-true"))
+
+
+class StageProgressBar(TQDMProgressBar):
+    """Lightning's bar, naming the stage and counting epochs from 1 ("tokenizer 3/12")."""
+
+    def __init__(self, stage: str):
+        super().__init__()
+        self.stage = stage
+
+    def on_train_epoch_start(self, trainer: L.Trainer, *args) -> None:
+        super().on_train_epoch_start(trainer, *args)
+        self.train_progress_bar.set_description(
+            f"{self.stage} {trainer.current_epoch + 1}/{trainer.max_epochs}"
+        )
 
 
 def make_trainer(
@@ -55,7 +74,12 @@ def make_trainer(
         check_val_every_n_epoch=int(fit.get("val_every") or 1),
         logger=list(loggers) if loggers else False,
         # the learning rate beside the losses, wherever they are logged
-        callbacks=[checkpoint, *([LearningRateMonitor("step")] if loggers else []), *callbacks],
+        callbacks=[
+            checkpoint,
+            *([LearningRateMonitor("step")] if loggers else []),
+            *([StageProgressBar(entry.name)] if progress else []),
+            *callbacks,
+        ],
         default_root_dir=entry.path,
         enable_progress_bar=progress,
         enable_model_summary=False,
