@@ -21,10 +21,8 @@ class StageWandbLogger(WandbLogger):
     step axis ``<stage>/step`` (every stage restarts at step 0), hyper-parameters under
     ``<stage>`` in the run's config (a later stage never overwrites an earlier one's)."""
 
-    LOGGER_JOIN_CHAR = "/"
-
     def __init__(self, stage: str, **options):
-        super().__init__(prefix=stage, **options)
+        super().__init__(**options)
         self.stage = stage
         self.experiment.define_metric(f"{stage}/step")
         self.experiment.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
@@ -34,9 +32,7 @@ class StageWandbLogger(WandbLogger):
         self.experiment.config.update({self.stage: params}, allow_val_change=True)
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
-        named = {f"{self.stage}/{k}": v for k, v in metrics.items() if k != "epoch"}
-        if "epoch" in metrics:
-            named[f"{self.stage}/epoch"] = metrics["epoch"]
+        named = {f"{self.stage}/{k}": v for k, v in metrics.items()}
         if step is not None:
             named[f"{self.stage}/step"] = step
         self.experiment.log(named)
@@ -81,10 +77,16 @@ class Loggers:
     def stage_done(self, stage: str, parameters: int, trained_in: str | None) -> None:
         """A stage's parameter count, and for a cached stage where it was trained (its curves are
         in that job's run)."""
-        if self.wandb_run is not None:
-            self.wandb_run.summary[f"{stage}/parameters"] = parameters
+        run = self.run()
+        if run is not None:
+            run.summary[f"{stage}/parameters"] = parameters
             if trained_in:
-                self.wandb_run.summary[f"{stage}/trained_in"] = trained_in
+                run.summary[f"{stage}/trained_in"] = trained_in
+
+    def run(self):
+        """The job's W&B run when ``logger`` asks for one (created here, so a job whose stages
+        are all cached still gets one), else None."""
+        return self.wandb() if "wandb" in (self.cfg.get("logger") or {}) else None
 
     def run_reference(self) -> str | None:
         """Where this job's W&B run is (a cached stage's entry keeps it)."""
@@ -93,9 +95,7 @@ class Loggers:
 
     def final(self, record: dict) -> None:
         """The test metrics as a W&B summary and table, then close the run."""
-        if self.wandb_run is None and "wandb" in (self.cfg.get("logger") or {}):
-            self.wandb()
-        if self.wandb_run is not None:
+        if self.run() is not None:
             import wandb
 
             self.wandb_run.summary.update({f"test/{k}": v for k, v in record["metrics"].items()})

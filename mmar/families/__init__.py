@@ -47,7 +47,6 @@ class Family:
     eval: type  # the family's eval: section (the shared protocol fields + its test-time settings)
     predictor: PredictorBuilder
     predictor_stages: tuple[str, ...]  # what the predictor is made of (every job trains them)
-    refiner: str | None = None  # the optional last stage that refines the predictor's output
     counted: tuple[str, ...] = field(default=())  # stages whose parameters the paper reports
 
     def sections(self) -> dict[str, type]:
@@ -71,7 +70,7 @@ def get_family(name: str) -> Family:
 
 def register() -> None:
     """Every family's section dataclasses as Hydra structured configs: ``schema/<stage>`` and
-    ``schema/<family>_eval`` (conf/model/<family>.yaml puts them under their sections)."""
+    ``schema/<family>_eval`` (conf/family/<family>.yaml puts them under their sections)."""
     store = ConfigStore.instance()
     for family in families().values():
         for name, section in family.sections().items():

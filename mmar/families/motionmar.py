@@ -39,6 +39,5 @@ MOTIONMAR = Family(
     eval=MotionMAREval,
     predictor=predictor,
     predictor_stages=("tokenizer", "generator"),
-    refiner="refiner",
     counted=("generator", "refiner"),  # the paper's 42.36 M: MAN with SAC + MRN, not the tokenizer
 )

@@ -64,7 +64,6 @@ SAGE = Family(
     eval=SageEval,
     predictor=predictor,
     predictor_stages=("sage_upper", "sage_lower", "sage_decoder"),
-    refiner="sage_refiner",
     # the published preset has 136.47 M parameters over all five (the paper lists 137.35 M)
     counted=("sage_vqvae", "sage_upper", "sage_lower", "sage_decoder", "sage_refiner"),
 )

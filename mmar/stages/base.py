@@ -20,6 +20,8 @@ from torch import Tensor, nn
 from torchmetrics import MetricCollection
 
 from mmar.body import Skeleton
+from mmar.eval.evaluate import Evaluator
+from mmar.eval.metrics import metric_collection
 from mmar.stages.config import section
 
 
@@ -123,18 +125,24 @@ class Stage(L.LightningModule):
                     f"{self.name()}: the learning-rate schedule needs a Trainer with max_epochs "
                     f"set (got max_epochs={epochs}, {total} steps)"
                 )
-            scheduler = schedule(optimizer, total_steps=int(total), epochs=epochs)
-            return {
-                "optimizer": optimizer,
-                "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
-            }
-        scheduler = schedule(optimizer)
+            scheduler, interval = schedule(optimizer, total_steps=int(total), epochs=epochs), "step"
+        else:
+            scheduler, interval = schedule(optimizer), "epoch"
         return {
             "optimizer": optimizer,
-            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"},
+            "lr_scheduler": {"scheduler": scheduler, "interval": interval},
         }
 
     # --- validation ------------------------------------------------------------------------------
+
+    def validate_with(self, predictor: Any, protocol: str = "online") -> None:
+        """``self.evaluator``: ``predictor`` through ``protocol`` on the stage's data (window, fps,
+        skeleton; None: the stage hands it predictions), scored into ``self.val_metrics``."""
+        fps = self.dataset.fps
+        self.evaluator = Evaluator(
+            predictor, protocol=protocol, window=self.window, fps=fps, skeleton=self.skeleton
+        )
+        self.val_metrics = metric_collection(fps=fps, prefix="val/")
 
     def metric_collections(self) -> Sequence[MetricCollection]:
         """The metrics validation updates; logged and reset at the end of every validation."""

@@ -32,8 +32,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mmar.eval.evaluate import Evaluator
-from mmar.eval.metrics import metric_collection
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.motionmar import Decoding, MotionMARPredictor, check_compatible
 from mmar.models.tokenizer import MotionTokenizer
@@ -121,12 +119,9 @@ class GeneratorStage(Stage):
         self.freeze(tokenizer=tokenizer)
         self.man = MotionAutoregressiveNetwork(man)
         # A plain attribute, not a submodule: the predictor wraps the live MAN and tokenizer.
-        self.evaluator = Evaluator(
-            MotionMARPredictor(tokenizer, self.man, Decoding(**self.config["decoding"])),
-            window=self.window, fps=self.dataset.fps,
-            skeleton=self.skeleton,
-        )  # fmt: skip
-        self.val_metrics = metric_collection(fps=self.dataset.fps, prefix="val/")
+        self.validate_with(
+            MotionMARPredictor(tokenizer, self.man, Decoding(**self.config["decoding"]))
+        )
 
     # --- teacher forcing ---------------------------------------------------------------------
 

@@ -60,11 +60,8 @@ class PredictedInputs:
         cache_dir: str | Path | None = None,
         batch_windows: int = BATCH_WINDOWS,
     ) -> None:
-        self.make_predictor, self.networks, self.settings = (
-            make_predictor,
-            dict(networks),
-            dict(settings),
-        )
+        self.make_predictor = make_predictor
+        self.networks, self.settings = dict(networks), dict(settings)
         self.window, self.batch_windows = window, batch_windows
         self.cache_dir = Path(cache_dir) if cache_dir else default_cache_dir() / "refiner-inputs"
 

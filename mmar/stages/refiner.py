@@ -42,8 +42,7 @@ from mmar import losses
 from mmar.body import NUM_JOINTS
 from mmar.body.rotations import sixd_to_rotmat
 from mmar.data.store import MotionStore
-from mmar.eval.evaluate import Evaluator
-from mmar.eval.metrics import SequenceMetric, metric_collection
+from mmar.eval.metrics import SequenceMetric
 from mmar.layout import HEAD, POSITION
 from mmar.models.man import MotionAutoregressiveNetwork
 from mmar.models.motionmar import Decoding, MotionMARPredictor
@@ -131,8 +130,7 @@ class BaseRefinerStage(Stage):
         (self.head_row,) = losses.tracker_rows(self.tracked_joints, (HEAD,))
         # The predictions come from the cache: the Evaluator only poses and scores them.
         fps = self.dataset.fps
-        self.evaluator = Evaluator(None, window=self.window, fps=fps, skeleton=self.skeleton)
-        self.val_metrics = metric_collection(fps=fps, prefix="val/")
+        self.validate_with(None)
         self.unrefined_metrics = MetricCollection(
             {name: SequenceMetric(name, fps=fps) for name in UNREFINED_METRICS},
             prefix="val/unrefined/",

@@ -20,8 +20,6 @@ from torch import Tensor
 
 from mmar import losses
 from mmar.body import GROUPS
-from mmar.eval.evaluate import Evaluator
-from mmar.eval.metrics import metric_collection
 from mmar.layout import HEAD
 from mmar.models.checkpoint import model_classes
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
@@ -87,11 +85,7 @@ class TokenizerStage(Stage):
         # a layout without the head or a wrist fails here rather than at the first step
         losses.tracker_rows(self.tracked_joints, (HEAD, *GROUPS["hands"]))
         self.model = model_cls(tokenizer)
-        self.val_metrics = metric_collection(fps=self.dataset.fps, prefix="val/")
-        self.evaluator = Evaluator(
-            Reconstruction(self.model), protocol="offline", window=self.window,
-            fps=self.dataset.fps, skeleton=self.skeleton,
-        )  # fmt: skip
+        self.validate_with(Reconstruction(self.model), protocol="offline")
 
     # --- training ----------------------------------------------------------------------------
 

@@ -23,8 +23,6 @@ import torch
 from torch import Tensor
 
 from mmar import losses
-from mmar.eval.evaluate import Evaluator
-from mmar.eval.metrics import metric_collection
 from mmar.models.sage.decoder import (
     FullBodyDecoder,
     FullBodyDecoderConfig,
@@ -97,12 +95,9 @@ class SageDecoderStage(Stage):
         )
         self.decoder = FullBodyDecoder(config)
         # A plain attribute, not a submodule: the predictor wraps the live decoder.
-        self.evaluator = Evaluator(
-            SagePredictor(self.upper, self.lower, self.decoder, self.sample_steps, seed=VAL_SEED),
-            window=self.window, fps=self.dataset.fps,
-            skeleton=self.skeleton,
-        )  # fmt: skip
-        self.val_metrics = metric_collection(fps=self.dataset.fps, prefix="val/")
+        self.validate_with(
+            SagePredictor(self.upper, self.lower, self.decoder, self.sample_steps, seed=VAL_SEED)
+        )
 
     # --- training ----------------------------------------------------------------------------
 

@@ -30,8 +30,6 @@ from torch import Tensor
 from mmar import losses
 from mmar.body import GROUPS
 from mmar.body.rotations import sixd_to_rotmat
-from mmar.eval.evaluate import Evaluator
-from mmar.eval.metrics import metric_collection
 from mmar.layout import HEAD
 from mmar.models.sage.vqvae import SageTokenizerConfig, SageTokenizers
 from mmar.stages.base import DatasetInfo, Stage, sequence_windows
@@ -90,11 +88,7 @@ class SageVQVAEStage(Stage):
         self.model = SageTokenizers(model)
         if self.loss_weights["hands"]:  # a layout without the head or a wrist fails here
             losses.tracker_rows(self.tracked_joints, (HEAD, *GROUPS["hands"]))
-        self.val_metrics = metric_collection(fps=self.dataset.fps, prefix="val/")
-        self.evaluator = Evaluator(
-            PartsReconstruction(self.model), protocol="offline", window=self.window,
-            fps=self.dataset.fps, skeleton=self.skeleton,
-        )  # fmt: skip
+        self.validate_with(PartsReconstruction(self.model), protocol="offline")
 
     # --- training ----------------------------------------------------------------------------
 
