@@ -26,6 +26,7 @@ BENCHMARKS = {
     "tokenizer": "mmar.bench.tokenizer",
     "generator": "mmar.bench.generator",
     "sage": "mmar.bench.sage",
+    "motion": "mmar.bench.motion",
 }
 
 
@@ -65,4 +66,4 @@ def cli(argv: list[str]) -> int:
     write_json(path, record)
     json.dump(result, sys.stdout, indent=1, default=str)
     print(f"\nwritten: {path}")
-    return 0
+    return 0 if result.get("ok", True) else 1  # a benchmark that checks a target reports a miss

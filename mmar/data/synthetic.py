@@ -32,10 +32,11 @@ from mmar.data.amass import MAX_FPS, MIN_FPS, save_sequence
 from mmar.data.synthetic_legs import place_on_floor
 from mmar.data.synthetic_motions import KINDS, Segment, Style, build_controls, plan_take
 from mmar.data.synthetic_pose import pose_take
+from mmar.data.synthetic_timing import irregular_timing
 from mmar.utils import atomic_write, write_json
 
 SUBSET = "Synthetic"
-GENERATOR_VERSION = 1  # bump on any change of the generated motion: cached trees are rewritten
+GENERATOR_VERSION = 2  # bump on any change of the generated motion: cached trees are rewritten
 _STAMP = "synthetic.json"
 _SPLITS = ("train", "test")
 
@@ -89,7 +90,7 @@ def synthesize_take(
     skeleton = Skeleton.smplh_male()
     controls = build_controls(rng, style, plan, fps)
     with _one_thread():
-        local = pose_take(controls, style, skeleton, fps, rng)
+        local = irregular_timing(rng, pose_take(controls, style, skeleton, fps, rng), fps)
         trans = place_on_floor(skeleton, local, controls, fps, rng.uniform(-1.0, 1.0, 2))
         poses = np.zeros((len(local), 156))
         poses[:, : 3 * NUM_JOINTS] = rotmat_to_axis_angle(local).reshape(len(local), -1).numpy()

@@ -114,7 +114,10 @@ def test_feet_do_not_slide_in_walking():
         step = np.linalg.norm(np.diff(point, axis=0), axis=1) * (contact[1:] & contact[:-1])
         starts = np.flatnonzero(np.diff(contact.astype(int)) == 1)
         slides += [step[a:b].sum() for a, b in itertools.pairwise(starts)]
-    assert len(slides) >= 6 and np.median(slides) < 0.025 and max(slides) < 0.04
+    # Irregular timing makes a planted foot wobble by a few cm of path (1.4 cm without it; the
+    # walking CMU clip 16_27 measures 5.7-8.7 cm this way); a foot sliding at walking pace would
+    # travel about 0.6 m per stance.
+    assert len(slides) >= 6 and np.median(slides) < 0.04 and max(slides) < 0.06
 
 
 def test_head_height_follows_posture():
@@ -138,9 +141,11 @@ def test_motion_is_smooth(written):
         speed = np.linalg.norm(np.diff(pos, axis=0), axis=-1) * FPS
         acceleration = np.linalg.norm(np.diff(pos, 2, axis=0), axis=-1) * FPS**2
         jerk = np.linalg.norm(np.diff(pos, 3, axis=0), axis=-1) * FPS**3
-        assert speed.max() < 7.0 and acceleration.max() < 150.0, path
-        assert np.percentile(acceleration[:, 0], 99) < 30.0, path  # the pelvis does not jolt
-        assert jerk.max() < 20_000.0, path  # a 5 mm jump in one frame would exceed this
+        # Bounds below the shared CMU clips' maxima at 120 fps (speed 2.1-16 m/s, acceleration
+        # 43-1,290 m/s^2, the pelvis' 99th percentile 2.5-163 m/s^2, jerk 8,100-261,000 m/s^3).
+        assert speed.max() < 12.0 and acceleration.max() < 1000.0, path
+        assert np.percentile(acceleration[:, 0], 99) < 60.0, path  # the pelvis does not jolt
+        assert jerk.max() < 120_000.0, path  # a 2.5 cm jump in one frame would exceed this
 
 
 def test_variety(written):
