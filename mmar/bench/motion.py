@@ -39,9 +39,9 @@ def markdown(comparison) -> str:
 
 def run(args: argparse.Namespace) -> dict:
     from mmar.config import compose
-    from mmar.data import motion_statistics as ms
     from mmar.data.amass import load_sequence
     from mmar.data.synthetic import SyntheticConfig, write_synthetic_amass
+    from mmar.eval import motion_statistics as ms
 
     config = SyntheticConfig(**dict(compose("train", []).data.synthetic))
     with tempfile.TemporaryDirectory() as root:

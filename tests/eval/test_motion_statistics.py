@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 
 from mmar.bench import cli as bench_cli
-from mmar.data import motion_statistics as ms
 from mmar.data.synthetic import SyntheticConfig, synthesize_take
 from mmar.data.synthetic_motions import Segment, Style
+from mmar.eval import motion_statistics as ms
 
 T = 240  # 4 s at 60 fps
 
