@@ -28,6 +28,7 @@ log = logging.getLogger("mmar")
 
 
 STOPPED: dict[str, str] = {}  # the signal that stopped the job, for its record
+STARTED: list[bool] = []  # a job began: Hydra composed a config
 
 
 def _interrupt(signum, frame) -> None:
@@ -37,6 +38,7 @@ def _interrupt(signum, frame) -> None:
 
 @hydra.main(config_path="conf", config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
+    STARTED.append(True)
     loggers = Loggers(cfg, output_dir(cfg))
     for stop in (signal.SIGTERM, signal.SIGINT):  # a scheduler's stop is handled as Ctrl-C
         signal.signal(stop, _interrupt)
@@ -73,5 +75,16 @@ def main(cfg: DictConfig) -> float | None:
     return record["metrics"].get("mpjpe")
 
 
+def cli() -> None:
+    """Hydra reports a config that does not compose (a typo'd key, an unknown option) with exit 1,
+    like any failure; it is a config error, found before any work: exit 2, as ours are."""
+    try:
+        main()
+    except SystemExit as stop:
+        if stop.code == 1 and not STARTED:
+            sys.exit(2)
+        raise
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -7,6 +7,7 @@ taking the remaining argument list (Hydra-style ``key=value`` overrides or its o
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -40,7 +41,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mmar: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.cli(rest) or 0)
+    try:
+        return int(module.cli(rest) or 0)
+    except Exception as error:
+        if not _is_config_error(error) or os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        cause = f"\n{error.__cause__}" if error.__cause__ else ""
+        print(f"mmar {name}: config error: {error}{cause}", file=sys.stderr)
+        return 2
+
+
+def _is_config_error(error: Exception) -> bool:
+    """A config that does not compose (Hydra's errors) or that ours refuse before any work."""
+    from hydra.errors import HydraException
+
+    from mmar.pipeline import ConfigError
+
+    return isinstance(error, HydraException | ConfigError)
 
 
 if __name__ == "__main__":

@@ -254,6 +254,20 @@ def test_a_config_error_exits_2_and_writes_no_record(tmp_path):
     assert not (tmp_path / "results").exists()
 
 
+@pytest.mark.parametrize(
+    "override, says",
+    [("tokenizer.loss.velocityy=1", "Key 'velocityy' not in 'TokenizerLoss'"),
+     ("data=amass_s4", "Could not find 'data/amass_s4'")],
+)  # fmt: skip
+def test_a_config_that_does_not_compose_exits_2(tmp_path, override, says):
+    """Hydra's own errors are config errors too: its short message, exit 2, no record."""
+    for sweep in ([], ["-m"]):
+        job = _train(tmp_path, *sweep, override, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        output, _ = job.communicate(timeout=120)
+        assert job.returncode == 2 and says in output and "Traceback" not in output, output
+    assert not (tmp_path / "results").exists()
+
+
 def test_a_typo_in_a_stage_section_fails_when_the_config_is_composed():
     from hydra.errors import ConfigCompositionException
 
