@@ -1,13 +1,16 @@
 """A job's loggers: CSV folders per stage, one W&B run for the job (offline unless the
-user sets WANDB_MODE), and the job's label and log folder."""
+user sets WANDB_MODE), each stage's history in its cache entry, and the job's label and log folder."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import json
+import math
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from lightning.pytorch.loggers import WandbLogger
+from lightning.pytorch.loggers import Logger, WandbLogger
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from mmar.paths import cache_dir as default_cache_dir
@@ -24,18 +27,74 @@ class StageWandbLogger(WandbLogger):
     def __init__(self, stage: str, **options):
         super().__init__(**options)
         self.stage = stage
-        self.experiment.define_metric(f"{stage}/step")
-        self.experiment.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
+        stage_axis(self.experiment, stage)
 
     def log_hyperparams(self, params: Mapping[str, Any] | Any) -> None:
         params = dict(params) if isinstance(params, Mapping) else vars(params)
         self.experiment.config.update({self.stage: params}, allow_val_change=True)
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
-        named = {f"{self.stage}/{k}": v for k, v in metrics.items()}
-        if step is not None:
-            named[f"{self.stage}/step"] = step
-        self.experiment.log(named)
+        log_stage(self.experiment, self.stage, metrics, step)
+
+
+def stage_axis(run, stage: str) -> None:
+    """``<stage>/*`` plotted against ``<stage>/step``: every stage's curves start at step 0."""
+    run.define_metric(f"{stage}/step")
+    run.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
+
+
+def log_stage(run, stage: str, metrics: Mapping[str, float], step: int | None) -> None:
+    named = {f"{stage}/{k}": v for k, v in metrics.items()}
+    if step is not None:
+        named[f"{stage}/step"] = step
+    run.log(named)
+
+
+class StageHistory(Logger):
+    """Every metric a stage logs, appended as JSON lines to ``history.jsonl`` in its cache entry.
+
+    A later job that finds the stage cached re-logs these curves into its own W&B run
+    (:meth:`Loggers.stage_done`). Lines are only appended, so a resumed stage continues the file;
+    :func:`read_history` keeps the last value per step and drops a line torn by a kill.
+    """
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self.path = Path(path)
+
+    @property
+    def name(self) -> str:
+        return "history"
+
+    @property
+    def version(self) -> int:
+        return 0
+
+    @rank_zero_only
+    def log_hyperparams(self, params: Any, *args: Any, **kwargs: Any) -> None:
+        pass  # the stage's config is in the job's config and in the entry's key
+
+    @rank_zero_only
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        line = {"step": step, "metrics": {k: float(v) for k, v in metrics.items()}}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as file:
+            file.write(json.dumps(line, allow_nan=True) + "\n")
+
+
+def read_history(path: Path) -> Iterator[tuple[int | None, dict[str, float]]]:
+    """``(step, metrics)`` in step order from a :class:`StageHistory` file; none if it is absent."""
+    if not path.is_file():
+        return
+    by_step: dict[int | None, dict[str, float]] = {}
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+            step, metrics = entry["step"], dict(entry["metrics"])
+        except (ValueError, KeyError, TypeError):
+            continue  # the last line of a killed job
+        by_step.setdefault(step, {}).update(metrics)
+    yield from sorted(by_step.items(), key=lambda item: -1 if item[0] is None else item[0])
 
 
 class Loggers:
@@ -74,14 +133,21 @@ class Loggers:
             )  # fmt: skip
         return self.wandb_run
 
-    def stage_done(self, stage: str, parameters: int, trained_in: str | None) -> None:
-        """A stage's parameter count, and for a cached stage where it was trained (its curves are
-        in that job's run)."""
+    def stage_done(
+        self, stage: str, parameters: int, trained_in: str | None, history: Path | None = None
+    ) -> None:
+        """A stage's parameter count; for a cached stage where it was trained, and its training
+        curves re-logged from the entry's ``history`` on the stage's own step axis."""
         run = self.run()
-        if run is not None:
-            run.summary[f"{stage}/parameters"] = parameters
-            if trained_in:
-                run.summary[f"{stage}/trained_in"] = trained_in
+        if run is None:
+            return
+        run.summary[f"{stage}/parameters"] = parameters
+        if trained_in:
+            run.summary[f"{stage}/trained_in"] = trained_in
+        if history is not None:
+            stage_axis(run, stage)
+            for step, metrics in read_history(history):
+                log_stage(run, stage, {k: v for k, v in metrics.items() if math.isfinite(v)}, step)
 
     def run(self):
         """The job's W&B run when ``logger`` asks for one (created here, so a job whose stages
@@ -92,6 +158,13 @@ class Loggers:
         """Where this job's W&B run is (a cached stage's entry keeps it)."""
         run = self.wandb_run
         return None if run is None else f"{run.dir} ({run.project}/{run.id})"
+
+    def image(self, key: str, path: Path, caption: str) -> None:
+        """A picture into the job's W&B run (when it has one)."""
+        if self.run() is not None:
+            import wandb
+
+            self.wandb_run.log({key: wandb.Image(str(path), caption=caption)})
 
     def final(self, record: dict) -> None:
         """The test metrics as a W&B summary and table, then close the run."""

@@ -15,6 +15,7 @@ import time
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import lightning as L
 import torch
@@ -26,7 +27,7 @@ from mmar.data.datamodule import MotionDataModule
 from mmar.data.prepare import prepare
 from mmar.data.store import MotionStore, StoreError
 from mmar.families import Family, StageSpec, get_family
-from mmar.loggers import Loggers, cache_root
+from mmar.loggers import Loggers, StageHistory, cache_root
 from mmar.stage_cache import StageEntry, locked, stage_entry
 from mmar.stages.base import DatasetInfo
 from mmar.stages.config import CADENCE
@@ -129,8 +130,9 @@ def run_stage(
             log.info("stage %s: reusing %s", name, entry.path)
             info = entry.info
             loggers.stage_done(
-                name, info.get("parameters", 0), info.get("wandb_run") or str(entry.path)
-            )
+                name, info.get("parameters", 0), info.get("wandb_run") or str(entry.path),
+                history=entry.history_file,
+            )  # fmt: skip
             return StageRun(entry, True, 0.0, info.get("parameters", 0))
         log.info("stage %s: training, %d epochs (%s)", name, fit["epochs"], entry.path)
         started = time.perf_counter()
@@ -139,7 +141,8 @@ def run_stage(
         extra = {"cache_dir": str(entry.path / "inputs")} if spec.feeds_itself else {}
         stage_cls = get_class(section["_target_"])
         module = stage_cls(section, dataset_info(store, cfg.data), **upstream, **extra)
-        trainer = make_trainer(entry, cfg.trainer, fit, loggers(name), progress=cfg.progress)
+        stage_loggers = [*loggers(name), StageHistory(entry.history_file)]
+        trainer = make_trainer(entry, cfg.trainer, fit, stage_loggers, progress=cfg.progress)
         fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer)
         seconds = time.perf_counter() - started
         log.info("stage %s: trained in %.0f s", name, seconds)
@@ -270,5 +273,24 @@ def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
     record = train_record(
         cfg, family, store, data_fingerprint(store, cfg.data), runs, result, timings
     )
+    if loggers.run() is not None:
+        loggers.image("test/reconstruction", *reconstruction(evaluator, store, result, loggers))
     loggers.final(record)
     return record
+
+
+def reconstruction(evaluator, store: MotionStore, result, loggers: Loggers) -> tuple[Path, str]:
+    """The test sequence of median MPJPE drawn as ground truth above prediction (a PNG)."""
+    from mmar.viz import comparison_strip
+
+    scores = result.per_sequence["mpjpe"]
+    index = int((scores - scores.median()).abs().to_numpy().argmin())
+    name, mpjpe = result.per_sequence["name"][index], float(scores[index])
+    motion = evaluator.sequence_motion(store.split("test"), index)
+    caption = f"{name}: MPJPE {mpjpe:.2f} cm (the test sequence of median MPJPE)"
+    out = loggers.output_dir / "reconstruction.png"
+    strip = comparison_strip(
+        motion.gt_positions.cpu().numpy(), motion.pred_positions.cpu().numpy(), evaluator.fps,
+        out, caption,
+    )  # fmt: skip
+    return strip, caption

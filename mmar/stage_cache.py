@@ -41,6 +41,11 @@ class StageEntry:
         return self.path / "model.pt"
 
     @property
+    def history_file(self) -> Path:
+        """Every metric the stage logged while training (:class:`mmar.loggers.StageHistory`)."""
+        return self.path / "history.jsonl"
+
+    @property
     def checkpoint_dir(self) -> Path:
         return self.path / "checkpoints"
 

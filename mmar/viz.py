@@ -147,6 +147,32 @@ def _filmstrip(positions: np.ndarray, fps: float, out: Path, frames: int, title:
         fig.savefig(tmp, dpi=90, format="png")
 
 
+def comparison_strip(
+    truth: np.ndarray, prediction: np.ndarray, fps: float, out: Path, title: str, frames: int = 6
+) -> Path:
+    """Ground truth (top row) above the prediction (bottom row, the truth in grey behind it) at
+    evenly spaced frames of one sequence, ``[N, 22, 3]`` each, seen from one camera; a PNG."""
+    picked = _pick(len(truth), frames)
+    azim = _view_azimuth(truth)
+    top = float(max(truth[..., 2].max(), prediction[..., 2].max())) + 0.1
+    fig = Figure(figsize=(2.2 * len(picked), 5.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    grey = ["0.7"] * len(BONES)
+    for row, label in enumerate(("ground truth", "prediction")):
+        for k, frame in enumerate(picked):
+            ax = fig.add_subplot(2, len(picked), row * len(picked) + k + 1, projection="3d")
+            if row:
+                _draw(ax, truth[frame], colours=grey, shadow=False)
+            _draw(ax, (prediction if row else truth)[frame])
+            _follow(ax, truth[frame], top)
+            _close_up(ax, azim)
+            ax.set_title(f"{label}, t = {frame / fps:.2f} s", fontsize=9)
+    fig.suptitle(title)
+    with atomic_write(out) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    return out
+
+
 def _animation(
     positions: np.ndarray, fps: float, out: Path, frames: int | None, title: str
 ) -> None:

@@ -171,6 +171,19 @@ def test_wandb_runs_offline_and_logs_every_stage(tmp_path, monkeypatch):
         assert key.encode() in logged, key
     assert b"tokenizer-train/loss" not in logged  # one namespace per stage, not a prefix
     assert str(tmp_path / "cache").encode() not in logged  # no machine paths in the config
+    (image,) = offline.glob("files/media/images/test/reconstruction_*.png")
+    assert image.stat().st_size > 10_000 and b"test/reconstruction" in logged
+
+    # Again: both stages are cached, and their training curves come back from the entries.
+    history = Path(record["stages"]["tokenizer"]["path"]) / "history.jsonl"
+    lines = [json.loads(line) for line in history.read_text().splitlines()]
+    assert any("train/loss" in line["metrics"] for line in lines)
+    elsewhere = f"paths.output_dir={tmp_path / 'again'}"
+    again = run(compose("train", [*overrides, *job_overrides(tmp_path), elsewhere]))
+    assert again["stages"]["tokenizer"]["cached"] and again["stages"]["generator"]["cached"]
+    (replayed,) = (tmp_path / "again" / "wandb").glob("offline-run-*/*.wandb")
+    for key in ("tokenizer/train/loss", "generator/train/loss", "tokenizer/trained_in"):
+        assert key.encode() in replayed.read_bytes(), key
 
 
 def test_cmu_clips_end_to_end(tmp_path, cmu_dir):

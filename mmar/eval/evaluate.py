@@ -34,6 +34,7 @@ from mmar.body import NUM_JOINTS, Skeleton
 from mmar.body.rotations import rotmat_to_axis_angle, sixd_to_rotmat
 from mmar.data.store import MotionStore, StoreSplit
 from mmar.eval.metrics import DEFINITIONS, metric_collection
+from mmar.eval.metrics.functional import Motion
 from mmar.eval.protocol import BATCH_WINDOWS, PREDICT, PROTOCOLS, Predictor, posed_at_head
 
 GT_ROTATIONS = ("raw", "targets")
@@ -160,6 +161,13 @@ class Evaluator:
         of one sequence, ``[T, ...]`` or a batch of one ``[1, T, ...]`` as a test DataLoader gives
         it, and ``name``. A LightningModule's ``test_step`` calls this with its own prediction.
         """
+        values = metrics(*self.motion(batch, pred6d, skeleton), sequence_id=_sequence_name(batch))
+        return {name: float(value) for name, value in values.items()}
+
+    def motion(
+        self, batch: Mapping, pred6d: Tensor | None = None, skeleton: Skeleton | None = None
+    ) -> Motion:
+        """One sequence as the metrics see it: both bodies posed at the head, and their rotations."""
         skeleton = skeleton or self.skeleton
         if skeleton is None:
             raise ValueError(
@@ -179,14 +187,22 @@ class Evaluator:
             gt_aa = _whole_sequence(batch["aa"], "aa", 3)
         else:
             gt_aa = rotmat_to_axis_angle(gt_rotmats)
-        values = metrics(
+        return Motion(
             posed_at_head(pred_rotmats, head_position, skeleton),
             posed_at_head(gt_rotmats, head_position, skeleton),
             rotmat_to_axis_angle(pred_rotmats),
             gt_aa,
-            sequence_id=_sequence_name(batch),
         )
-        return {name: float(value) for name, value in values.items()}
+
+    def sequence_motion(self, split: StoreSplit, index: int) -> Motion:
+        """Sequence ``index`` of ``split`` predicted and posed as :meth:`evaluate` scores it."""
+        with torch.inference_mode(), _eval_mode(self.predictor, self.refiner):
+            return self.motion(self._batch(split, index), skeleton=self._store_skeleton(split))
+
+    def _batch(self, split: StoreSplit, index: int) -> dict:
+        arrays = split.sequence(index)
+        batch = {k: torch.from_numpy(np.array(arrays[k])).to(self.device) for k in _FIELDS}
+        return batch | {"name": split.names[index]}
 
     def _store_skeleton(self, split: StoreSplit) -> Skeleton:
         store = MotionStore.open(split.path.parent)
@@ -220,9 +236,7 @@ class Evaluator:
         ):
             job = bar.add_task(f"evaluating {split.path.name}", total=count)
             for i in range(count):
-                arrays = split.sequence(i)
-                batch = {k: torch.from_numpy(np.array(arrays[k])).to(self.device) for k in _FIELDS}
-                batch["name"] = split.names[i]
+                batch = self._batch(split, i)
                 values = self.update(metrics, batch, skeleton=skeleton)
                 rows.append({"name": batch["name"], "frames": len(batch["targets"]), **values})
                 bar.advance(job)
