@@ -13,8 +13,15 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "prepare": ("mmar.data.prepare", "Prepare a protocol's processed store (Hydra overrides)"),
     "import-bvh": ("mmar.data.bvh", "Import BVH mocap as AMASS-format npz on the SMPL skeleton"),
-    "visualize": ("mmar.viz", "Draw an AMASS-format motion as a skeleton (png/gif/mp4)"),
+    "visualize": (
+        "mmar.viz",
+        "Draw an AMASS-format motion, or --compare it with ground truth (png/gif/mp4)",
+    ),
     "evaluate": ("mmar.evaluate", "Score a predictor on a test split; write a record"),
+    "reconstruct": (
+        "mmar.reconstruct",
+        "Reconstruct bodies from tracker recordings (trained model)",
+    ),
     "tables": ("mmar.tables", "Rebuild the paper's tables from results/runs/ (markdown + LaTeX)"),
     "bench": ("mmar.bench", "Run a benchmark and write JSON into results/bench/"),
     "import-official": (

@@ -10,13 +10,20 @@ shadow (z = 0), to judge foot contact.
   facing direction;
 - ``.gif`` (Pillow, shipped with matplotlib) / ``.mp4`` (needs ffmpeg): the motion in real time,
   the camera following the pelvis.
+
+``mmar visualize --compare PRED GT`` (:func:`compare`) draws a prediction against its ground truth
+on common frame times (:func:`align`): a PNG of ground truth, prediction and both overlaid at evenly
+spaced frames above the per-frame MPJPE (:func:`comparison_strip`, which training runs also log),
+or a GIF/MP4 of ground truth beside the prediction overlaid on it.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -33,6 +40,7 @@ from mmar.utils import atomic_write
 BONES = tuple((PARENTS[j], j) for j in range(1, len(PARENTS)))
 _SIDE_COLOURS = {"left": "tab:blue", "right": "tab:red"}
 BONE_COLOURS = tuple(_SIDE_COLOURS.get(JOINT_NAMES[j].split("_")[0], "0.2") for _, j in BONES)
+GREY = ("0.7",) * len(BONES)  # ground truth behind a prediction drawn over it
 ANIMATION_FPS = 20.0  # GIF/MP4 frame rate by default: smooth enough, and small files
 HALF_WIDTH = 0.8  # metres shown around the pelvis in the close-up views
 _LEFT, _RIGHT = JOINT_INDEX["left_hip"], JOINT_INDEX["right_hip"]
@@ -147,26 +155,85 @@ def _filmstrip(positions: np.ndarray, fps: float, out: Path, frames: int, title:
         fig.savefig(tmp, dpi=90, format="png")
 
 
+class _Layer(NamedTuple):
+    """One skeleton drawn in a panel: world joints ``[N, 22, 3]``, its bone colours and shadow."""
+
+    positions: np.ndarray
+    colours: Sequence[str] = BONE_COLOURS
+    shadow: bool = True
+
+
+# A panel is a label and its layers; the first layer is the one the camera follows.
+_Panel = tuple[str, Sequence[_Layer]]
+
+
+def _draw_panel(ax, layers: Sequence[_Layer], frame: int, top: float) -> list[tuple[list, list]]:
+    """Every layer of a panel at ``frame``, boxed around the first; returns each one's artists."""
+    artists = [_draw(ax, layer.positions[frame], layer.colours, layer.shadow) for layer in layers]
+    _follow(ax, layers[0].positions[frame], top)
+    return artists
+
+
+def _move(artists: tuple[list, list], joints: np.ndarray) -> None:
+    bones, shadows = artists
+    for (p, j), bone in zip(BONES, bones, strict=True):
+        bone.set_data_3d(*joints[[p, j]].T)
+    for (p, j), shadow in zip(BONES[: len(shadows)], shadows, strict=True):  # none on overlays
+        shadow.set_data_3d(*(joints[[p, j]] * [1.0, 1.0, 0.0]).T)
+
+
+def _height(panels: Sequence[_Panel]) -> float:
+    """The top of every panel's box: above the tallest skeleton drawn anywhere."""
+    return (
+        max(float(layer.positions[..., 2].max()) for _, layers in panels for layer in layers) + 0.1
+    )
+
+
+def mpjpe_cm(truth: np.ndarray, prediction: np.ndarray) -> np.ndarray:
+    """Per-frame MPJPE ``[N]`` (cm) of world joints ``[N, 22, 3]``, as the evaluation's ``mpjpe``
+    scores it: no alignment, the mean over the joints of the L2 distance."""
+    return np.linalg.norm(prediction - truth, axis=-1).mean(axis=-1) * 100.0
+
+
+def _mpjpe_curve(ax, errors: np.ndarray, fps: float, picked: np.ndarray) -> None:
+    """MPJPE over time, the frames drawn above marked on it."""
+    times = np.arange(len(errors)) / fps
+    ax.plot(times, errors, color="tab:purple", lw=1.5, label=f"mean {errors.mean():.2f} cm")
+    ax.axhline(errors.mean(), color="tab:purple", lw=1, ls="--")
+    ax.plot(times[picked], errors[picked], "ko", ms=4, label="frames drawn above")
+    ax.set(xlabel="time (s)", ylabel="MPJPE (cm)", xlim=(0, max(times[-1], 1 / fps)))
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+
+
 def comparison_strip(
     truth: np.ndarray, prediction: np.ndarray, fps: float, out: Path, title: str, frames: int = 6
 ) -> Path:
-    """Ground truth (top row) above the prediction (bottom row, the truth in grey behind it) at
-    evenly spaced frames of one sequence, ``[N, 22, 3]`` each, seen from one camera; a PNG."""
+    """Ground truth, prediction, and both overlaid (truth grey), in three rows at evenly spaced
+    frames of one sequence (``[N, 22, 3]`` each, frame k at ``k / fps``, in one world), every panel
+    from one camera and titled with its frame's MPJPE; below, MPJPE over time. Writes a PNG."""
+    if truth.shape != prediction.shape:
+        raise ValueError(f"truth {truth.shape} and prediction {prediction.shape} differ in shape")
+    errors = mpjpe_cm(truth, prediction)
     picked = _pick(len(truth), frames)
-    azim = _view_azimuth(truth)
-    top = float(max(truth[..., 2].max(), prediction[..., 2].max())) + 0.1
-    fig = Figure(figsize=(2.2 * len(picked), 5.0), layout="constrained")
+    rows: tuple[_Panel, ...] = (
+        ("ground truth", [_Layer(truth)]),
+        ("prediction", [_Layer(prediction)]),
+        ("prediction over ground truth (grey)", [_Layer(truth, GREY, False), _Layer(prediction)]),
+    )
+    azim, top = _view_azimuth(truth), _height(rows)
+    fig = Figure(figsize=(max(2.2 * len(picked), 10), 9.0), layout="constrained")
     FigureCanvasAgg(fig)
-    grey = ["0.7"] * len(BONES)
-    for row, label in enumerate(("ground truth", "prediction")):
+    *strips, below = fig.subfigures(len(rows) + 1, 1, height_ratios=(*[1] * len(rows), 0.9))
+    for strip, (label, layers) in zip(strips, rows, strict=True):
+        strip.suptitle(label, fontsize=10)
         for k, frame in enumerate(picked):
-            ax = fig.add_subplot(2, len(picked), row * len(picked) + k + 1, projection="3d")
-            if row:
-                _draw(ax, truth[frame], colours=grey, shadow=False)
-            _draw(ax, (prediction if row else truth)[frame])
-            _follow(ax, truth[frame], top)
+            ax = strip.add_subplot(1, len(picked), k + 1, projection="3d")
+            _draw_panel(ax, layers, frame, top)
             _close_up(ax, azim)
-            ax.set_title(f"{label}, t = {frame / fps:.2f} s", fontsize=9)
+            ax.set_title(f"t = {frame / fps:.2f} s, {errors[frame]:.1f} cm", fontsize=9)
+    _mpjpe_curve(below.add_subplot(), errors, fps, picked)
     fig.suptitle(title)
     with atomic_write(out) as tmp:
         fig.savefig(tmp, dpi=80, format="png")
@@ -174,34 +241,53 @@ def comparison_strip(
 
 
 def _animation(
-    positions: np.ndarray, fps: float, out: Path, frames: int | None, title: str
+    panels: Sequence[_Panel],
+    fps: float,
+    out: Path,
+    frames: int | None,
+    caption: Callable[[int], str],
 ) -> None:
+    """The panels side by side, played in real time; ``caption(frame)`` titles each image."""
     writer_name = "pillow" if out.suffix.lower() == ".gif" else "ffmpeg"
     if not animation.writers.is_available(writer_name):
         need = "Pillow" if writer_name == "pillow" else "ffmpeg on PATH"
         raise RuntimeError(f"{out}: writing {out.suffix} needs {need}, which is not available")
-    count = len(positions) if frames is None else frames
-    picked = _pick(len(positions), min(count, round(len(positions) * ANIMATION_FPS / fps)))
-    rate = len(picked) * fps / len(positions)  # keeps real-time playback
-    fig = Figure(figsize=(4, 4.4), layout="constrained")
+    lead = panels[0][1][0].positions  # frames and camera follow the first panel's first layer
+    length = len(lead)
+    count = length if frames is None else frames
+    picked = _pick(length, min(count, round(length * ANIMATION_FPS / fps)))
+    rate = len(picked) * fps / length  # keeps real-time playback
+    fig = Figure(figsize=(4 * len(panels), 4.4), layout="constrained")
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(projection="3d")
-    _close_up(ax, _view_azimuth(positions))
-    ax.plot(*(positions[:, 0] * [1, 1, 0]).T, color="0.85", lw=1)
-    bones, shadows = _draw(ax, positions[picked[0]])
-    top = float(positions[..., 2].max()) + 0.1
+    azim, top = _view_azimuth(lead), _height(panels)
+    drawn = []
+    for k, (label, layers) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
+        _close_up(ax, azim)
+        ax.plot(*(layers[0].positions[:, 0] * [1, 1, 0]).T, color="0.85", lw=1)
+        ax.set_title(label, fontsize=9)
+        drawn.append((ax, layers, _draw_panel(ax, layers, picked[0], top)))
 
     def update(k: int) -> None:
-        joints = positions[picked[k]]
-        for (p, j), bone, shadow in zip(BONES, bones, shadows, strict=True):
-            bone.set_data_3d(*joints[[p, j]].T)
-            shadow.set_data_3d(*(joints[[p, j]] * [1.0, 1.0, 0.0]).T)
-        _follow(ax, joints, top)
-        ax.set_title(f"{title}\nt = {picked[k] / fps:.2f} s", fontsize=9)
+        for ax, layers, artists in drawn:
+            for layer, artist in zip(layers, artists, strict=True):
+                _move(artist, layer.positions[picked[k]])
+            _follow(ax, layers[0].positions[picked[k]], top)
+        fig.suptitle(caption(int(picked[k])), fontsize=9)
 
     movie = animation.FuncAnimation(fig, update, frames=len(picked))
     with atomic_write(out) as tmp:
         movie.save(tmp, writer=animation.writers[writer_name](fps=rate), dpi=80)
+
+
+def _output(out_path: str | Path, frames: int | None) -> tuple[Path, bool]:
+    """The output path and whether it is a still (PNG) rather than an animation (GIF/MP4)."""
+    out = Path(out_path)
+    if out.suffix.lower() not in (".png", ".gif", ".mp4"):
+        raise ValueError(f"{out}: unknown output type {out.suffix!r} (use .png, .gif or .mp4)")
+    if frames is not None and frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    return out, out.suffix.lower() == ".png"
 
 
 def visualize(
@@ -215,33 +301,141 @@ def visualize(
     ``frames``: how many evenly spaced frames to draw (PNG default 8; GIF/MP4 default: the clip at
     ~20 fps, played in real time).
     """
-    out = Path(out_path)
-    kinds = {".png": "filmstrip", ".gif": "animation", ".mp4": "animation"}
-    if out.suffix.lower() not in kinds:
-        raise ValueError(f"{out}: unknown output type {out.suffix!r} (use .png, .gif or .mp4)")
-    if frames is not None and frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
+    out, still = _output(out_path, frames)
     positions, fps = joint_positions(npz_path, skeleton)
     title = f"{Path(npz_path).name}: {len(positions)} frames at {fps:g} Hz"
-    if kinds[out.suffix.lower()] == "filmstrip":
+    if still:
         _filmstrip(positions, fps, out, 8 if frames is None else frames, title)
     else:
-        _animation(positions, fps, out, frames, title)
+        _animation(
+            [("", [_Layer(positions)])], fps, out, frames, lambda f: f"{title}\nt = {f / fps:.2f} s"
+        )
     return out
 
 
-def cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="mmar visualize", description="Draw an AMASS-format motion file as a skeleton."
+def common_frames(pred_count: int, pred_fps: float, gt_count: int, gt_fps: float) -> np.ndarray:
+    """For each prediction frame ``i`` whose time ``i / pred_fps`` lies within the ground truth's
+    span ``[0, (gt_count - 1) / gt_fps]``, the index of the ground-truth frame nearest in time
+    (ties to the later one); their number is the number of common frames."""
+    # A hair of slack, so that 1/60 s steps land on 1/120 s frames despite float rounding.
+    count = min(pred_count, int(np.floor((gt_count - 1) * pred_fps / gt_fps + 1e-9)) + 1)
+    nearest = np.floor(np.arange(count) * gt_fps / pred_fps + 0.5).astype(int)
+    return nearest.clip(0, gt_count - 1)
+
+
+class Aligned(NamedTuple):
+    """Ground truth and prediction ``[M, 22, 3]`` on common frame times ``k / fps``."""
+
+    truth: np.ndarray
+    prediction: np.ndarray
+    fps: float  # the prediction's frame rate
+
+
+def align(pred_path: str | Path, gt_path: str | Path, skeleton: Skeleton | None = None) -> Aligned:
+    """Pose both AMASS-format files and put them on the prediction's frame times (frame 0 of each
+    is time 0) that lie within the ground truth's span, each matched with the ground-truth frame
+    nearest in time (no interpolation: every pose drawn and scored is one the file holds).
+
+    Raises ValueError naming both files when they share fewer than two frame times, i.e. overlap
+    in no stretch of time.
+    """
+    prediction, pred_fps = joint_positions(pred_path, skeleton)
+    truth, gt_fps = joint_positions(gt_path, skeleton)
+    nearest = common_frames(len(prediction), pred_fps, len(truth), gt_fps)
+    if len(nearest) < 2:
+        raise ValueError(
+            f"{pred_path} ({len(prediction)} frames at {pred_fps:g} Hz) and {gt_path} "
+            f"({len(truth)} frames at {gt_fps:g} Hz) overlap in no stretch of time"
+        )
+    return Aligned(truth[nearest], prediction[: len(nearest)], pred_fps)
+
+
+def compare(
+    pred_path: str | Path,
+    gt_path: str | Path,
+    out_path: str | Path,
+    frames: int | None = None,
+    skeleton: Skeleton | None = None,
+) -> Path:
+    """Draw the prediction ``pred_path`` against its ground truth ``gt_path`` (both AMASS-format,
+    any frame rates; aligned by :func:`align`) into ``out_path``; returns the path.
+
+    ``.png``: :func:`comparison_strip` (``frames`` panels a row, default 6); ``.gif``/``.mp4``:
+    ground truth, and prediction over grey ground truth, side by side in real time (``frames``
+    images, default ~20 fps), titled with each frame's MPJPE.
+    """
+    out, still = _output(out_path, frames)
+    pair = align(pred_path, gt_path, skeleton)
+    errors = mpjpe_cm(pair.truth, pair.prediction)
+    names = f"{Path(pred_path).name} (prediction) vs {Path(gt_path).name} (ground truth)"
+    span = f"{len(errors)} frames at {pair.fps:g} Hz"
+    if still:
+        title = f"{names}: mean MPJPE {errors.mean():.2f} cm over {span}"
+        return comparison_strip(
+            pair.truth, pair.prediction, pair.fps, out, title, 6 if frames is None else frames
+        )
+    panels = (
+        ("ground truth", [_Layer(pair.truth)]),
+        (
+            "prediction over ground truth (grey)",
+            [_Layer(pair.truth, GREY, False), _Layer(pair.prediction)],
+        ),
     )
-    parser.add_argument("npz", type=Path, help="AMASS-format motion file")
+
+    def caption(frame: int) -> str:
+        return f"{names}\nt = {frame / pair.fps:.2f} s, MPJPE {errors[frame]:.1f} cm"
+
+    _animation(panels, pair.fps, out, frames, caption)
+    return out
+
+
+USAGE = """\
+mmar visualize NPZ --out OUT [--frames N] [--model MODEL]
+       mmar visualize --compare PRED GT --out OUT [--frames N] [--model MODEL]"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mmar visualize",
+        usage=USAGE,
+        description=(
+            "Draw an AMASS-format motion file as a skeleton; or, with --compare, a prediction "
+            "against its ground truth: side by side and overlaid at the prediction's frame times "
+            "(each matched with the nearest ground-truth frame), with per-frame MPJPE."
+        ),
+    )
+    parser.add_argument(
+        "npz", type=Path, nargs="?", metavar="NPZ", help="AMASS-format motion file to draw"
+    )
+    parser.add_argument(
+        "--compare",
+        type=Path,
+        nargs=2,
+        metavar=("PRED", "GT"),
+        help="draw prediction PRED against ground truth GT (AMASS-format, any frame rates)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="output .png, .gif or .mp4")
-    parser.add_argument("--frames", type=int, help="number of frames to draw")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        metavar="N",
+        help="frames to draw (PNG: panels a row; GIF/MP4: images)",
+    )
     parser.add_argument("--model", type=Path, help="SMPL-H model.npz (default: built-in skeleton)")
+    return parser
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = _parser()
     args = parser.parse_args(argv)
+    if (args.npz is None) == (args.compare is None):
+        parser.error("give one motion file NPZ, or --compare PRED GT")
     try:
         skeleton = None if args.model is None else skeleton_from_model_file(args.model)
-        print(visualize(args.npz, args.out, args.frames, skeleton))
+        if args.compare is None:
+            print(visualize(args.npz, args.out, args.frames, skeleton))
+        else:
+            print(compare(*args.compare, args.out, args.frames, skeleton))
     except (SequenceError, ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -27,6 +27,7 @@ BENCHMARKS = {
     "generator": "mmar.bench.generator",
     "sage": "mmar.bench.sage",
     "motion": "mmar.bench.motion",
+    "stream": "mmar.bench.stream",
 }
 
 

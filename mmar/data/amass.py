@@ -7,6 +7,7 @@ problem, so a batch job can list failures and go on.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -124,10 +125,12 @@ def save_sequence(
     fps: float,
     gender: str = "male",
     betas: np.ndarray | None = None,
+    metadata: Mapping[str, str] | None = None,
 ) -> None:
     """Write an AMASS SMPL+H G-format npz (poses (N, 156) with zero hands), atomically.
 
-    ``poses`` may be ``[N, 22, 3]`` / ``[N, 66]`` (body only) or ``[N, 156]``.
+    ``poses`` may be ``[N, 22, 3]`` / ``[N, 66]`` (body only) or ``[N, 156]``. ``metadata``: extra
+    string fields (e.g. which model made a reconstruction); readers of AMASS ignore them.
     """
     poses = np.asarray(poses, dtype=np.float64).reshape(len(trans), -1)
     full = np.zeros((len(poses), 156))
@@ -140,4 +143,5 @@ def save_sequence(
             mocap_framerate=np.float64(fps),
             gender=np.array(gender),
             betas=np.zeros(16) if betas is None else np.asarray(betas, dtype=np.float64),
+            **{key: np.array(str(value)) for key, value in (metadata or {}).items()},
         )

@@ -19,6 +19,12 @@ The open format: one ``.npz`` per sequence (``allow_pickle=False``; :func:`save_
       gt_time (N,)   optional: each ground-truth frame's time in seconds on the device clock;
                      default i / mocap_framerate
 
+Without the ground truth (no ``poses``/``trans``) the file is a *tracker recording*, what a headset
+alone produces: :func:`mmar.data.recording.load_recording` reads its devices as trackers (``kind``
+is not needed there) and ``TrackerRecording.at_fps(..., offsets=...)`` removes the calibration
+offsets (:class:`mmar.data.calibration.Offset`, per device). Preparation (training and evaluation
+data) needs the body, so :func:`load_device_sequence` refuses such a file and says so.
+
 Writing an adapter for a release (GORP, whose files are not public yet). An adapter is a class
 with ``read(path, data=None) -> DeviceSequence`` registered with :func:`register_adapter` (or named
 as ``"package.module:Class"`` in ``data.adapter``); it must deliver exactly the above:
@@ -101,57 +107,83 @@ def _increasing(time: np.ndarray) -> bool:
     return bool(np.isfinite(time).all() and (np.diff(time) > 0).all())
 
 
+def stream_samples(
+    path: Path,
+    what: str,
+    keys: Mapping[str, str],
+    arrays: Mapping[str, np.ndarray],
+    error: type[SequenceError] = SequenceError,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate one stream's raw ``time``, ``position``, ``orientation`` (xyzw) and ``valid``.
+
+    ``keys`` names each of them as the file does (for the messages), ``what`` the stream ("the left
+    device"); problems raise ``error(path, problem)``. Returns float64 ``time [N]``, ``rotation
+    [N, 3, 3]`` (identity where not valid) and ``position [N, 3]``. Tracker recordings
+    (:mod:`mmar.data.recording`) share these checks.
+    """
+    time, position, quat, valid = (arrays[f] for f in ("time", "position", "orientation", "valid"))
+    if time.ndim != 1:
+        raise error(path, f"{keys['time']} must be (N,), got {time.shape}")
+    n = len(time)
+    expected = {"position": (n, 3), "orientation": (n, 4), "valid": (n,)}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            raise error(
+                path,
+                f"{keys[name]} must be {shape} (N = len({keys['time']})), got {arrays[name].shape}",
+            )
+    if valid.dtype != np.bool_:
+        raise error(path, f"{keys['valid']} has dtype {valid.dtype}, expected bool")
+    if not valid.any():
+        raise error(path, f"{what} has no valid sample")
+    if not _increasing(time):
+        raise error(path, f"{keys['time']} must be finite and strictly increasing")
+    pose = np.concatenate([position, quat], axis=1)[valid]
+    if not np.isfinite(pose).all():
+        raise error(path, f"{what} has NaN/Inf in a valid sample")
+    norm = np.linalg.norm(quat[valid], axis=1)
+    if (np.abs(norm - 1) > QUAT_TOLERANCE).any():
+        sample = int(np.flatnonzero(valid)[np.argmax(np.abs(norm - 1))])
+        raise error(path, f"{keys['orientation']}[{sample}] is not a unit quaternion")
+    rotation = np.tile(np.eye(3), (n, 1, 1))
+    unit = torch.from_numpy(quat[valid] / norm[:, None]).to(torch.float64)
+    rotation[valid] = roma.unitquat_to_rotmat(unit).numpy()
+    return time.astype(np.float64), rotation, position.astype(np.float64)
+
+
 def _device_arrays(path: Path, arrays: Mapping[str, np.ndarray], device: str) -> DeviceStream:
     keys = {f: f"{device}_{f}" for f in ("time", "position", "orientation", "valid", "kind")}
     for key in keys.values():
         if key not in arrays:
             raise SequenceError(path, f"missing key {key!r}: not a device file (mmar.data.device)")
-    time, position, quat, valid = (
-        arrays[keys[f]] for f in ("time", "position", "orientation", "valid")
-    )
-    if time.ndim != 1:
-        raise SequenceError(path, f"{keys['time']} must be (N,), got {time.shape}")
-    n = len(time)
-    expected = {"position": (n, 3), "orientation": (n, 4), "valid": (n,)}
-    for name, shape in expected.items():
-        if arrays[keys[name]].shape != shape:
-            raise SequenceError(
-                path,
-                f"{keys[name]} must be {shape} (N = len({keys['time']})), got {arrays[keys[name]].shape}",
-            )
-    if valid.dtype != np.bool_:
-        raise SequenceError(path, f"{keys['valid']} has dtype {valid.dtype}, expected bool")
     kind = arrays[keys["kind"]].reshape(-1)[0].item() if arrays[keys["kind"]].size else ""
     kind = kind.decode("utf-8", errors="replace") if isinstance(kind, bytes) else str(kind)
     if kind not in KINDS[device]:
         raise SequenceError(
             path, f"{keys['kind']}={kind!r}; a {device} device is one of {KINDS[device]}"
         )
-    if not valid.any():
-        raise SequenceError(path, f"the {device} device has no valid sample")
-    if not _increasing(time):
-        raise SequenceError(path, f"{keys['time']} must be finite and strictly increasing")
-    pose = np.concatenate([position, quat], axis=1)[valid]
-    if not np.isfinite(pose).all():
-        raise SequenceError(path, f"the {device} device has NaN/Inf in a valid sample")
-    norm = np.linalg.norm(quat[valid], axis=1)
-    if (np.abs(norm - 1) > QUAT_TOLERANCE).any():
-        sample = int(np.flatnonzero(valid)[np.argmax(np.abs(norm - 1))])
-        raise SequenceError(path, f"{keys['orientation']}[{sample}] is not a unit quaternion")
-    rotation = np.tile(np.eye(3), (n, 1, 1))
-    unit = torch.from_numpy(quat[valid] / norm[:, None]).to(torch.float64)
-    rotation[valid] = roma.unitquat_to_rotmat(unit).numpy()
-    return DeviceStream(time.astype(np.float64), rotation, position.astype(np.float64), valid, kind)
+    samples = {f: arrays[key] for f, key in keys.items()}
+    time, rotation, position = stream_samples(path, f"the {device} device", keys, samples)
+    return DeviceStream(time, rotation, position, samples["valid"], kind)
 
 
 def load_device_sequence(path: str | Path, data: bytes | None = None) -> DeviceSequence:
     """Read and validate one open-format file; every problem raises :class:`SequenceError`."""
     path = Path(path)
-    body = load_sequence(path, data)  # the ground truth is an AMASS motion: same checks
+    if data is None and not path.is_file():
+        raise SequenceError(path, "no such file")
     try:
         arrays = read_npz(path if data is None else data)
     except NpzError as err:
         raise SequenceError(path, str(err)) from err
+    missing = [key for key in ("poses", "trans") if key not in arrays]
+    if missing:
+        raise SequenceError(
+            path,
+            f"no ground-truth body (missing {', '.join(missing)}): a tracker recording, which "
+            "mmar.data.recording.load_recording reads; training and evaluation data need the body",
+        )
+    body = load_sequence(path, data)  # the ground truth is an AMASS motion: same checks
     devices = {device: _device_arrays(path, arrays, device) for device in DEVICES}
     frames = len(body.poses)
     gt_time = arrays.get("gt_time", np.arange(frames) / body.source_fps)

@@ -179,6 +179,18 @@ def test_bad_files_name_the_file_and_the_problem(tmp_path, skeleton, change, pro
     assert err.value.path == str(path)
 
 
+def test_a_bodyless_file_is_refused_as_a_recording_without_ground_truth(tmp_path, skeleton):
+    seq = _recording(tmp_path, skeleton, frames=60, **CLEAN)
+    path = _save_with(tmp_path, seq, poses=None, trans=None, mocap_framerate=None)
+    problem = "no ground-truth body \\(missing poses, trans\\).*load_recording.*need the body"
+    for read in (load_device_sequence, get_adapter("open").read):  # what preparation calls
+        with pytest.raises(SequenceError, match=problem) as err:
+            read(path)
+        assert err.value.path == str(path)
+    with pytest.raises(SequenceError, match="no such file"):
+        load_device_sequence(tmp_path / "missing.npz")
+
+
 def test_bad_samples_are_refused(tmp_path, skeleton):
     seq = _recording(tmp_path, skeleton, frames=60, **CLEAN)
     left = seq.devices["left"]

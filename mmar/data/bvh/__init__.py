@@ -1,4 +1,4 @@
-"""BVH motion capture -> AMASS-format npz on the 22-joint SMPL skeleton (``mmar import-bvh``).
+"""BVH motion capture <-> AMASS-format npz on the 22-joint SMPL skeleton (``mmar import-bvh``).
 
 1. :mod:`mmar.data.bvh.reader`: :func:`read_bvh` parses a BVH file into a :class:`Bvh`; every
    defect raises :class:`BvhError` naming file and line.
@@ -6,6 +6,8 @@
    :func:`retarget` moves its motion onto SMPL bone by bone, as a joint map says
    (:func:`read_joint_map`; :data:`CMU_MAP` for CMU's skeleton).
 3. Here: :func:`import_bvh` writes one clip as an npz; :func:`cli` is ``mmar import-bvh``.
+4. :mod:`mmar.data.bvh.writer`: :func:`write_bvh` writes AMASS-format motion as a BVH on the SMPL
+   skeleton, which ``mmar import-bvh --smpl`` (:data:`SMPL_MAP`) reads back as the same motion.
 """
 
 from __future__ import annotations
@@ -28,12 +30,15 @@ from mmar.data.bvh.retarget import (
     read_joint_map,
     retarget,
 )
+from mmar.data.bvh.writer import SMPL_MAP, SMPL_UNIT_M, write_bvh
 
 __all__ = [
     "CMU_MAP",
     "CMU_UNIT_M",
     "FEET",
     "IMPORT_VERSION",
+    "SMPL_MAP",
+    "SMPL_UNIT_M",
     "Y_UP_TO_Z_UP",
     "Bvh",
     "BvhError",
@@ -45,6 +50,7 @@ __all__ = [
     "read_bvh",
     "read_joint_map",
     "retarget",
+    "write_bvh",
 ]
 IMPORT_VERSION = 1  # bump when import_bvh writes other motion: cached imports are keyed on it
 
@@ -97,8 +103,15 @@ def _parser() -> argparse.ArgumentParser:
     add("inputs", nargs="+", type=Path, help="BVH files or folders (searched recursively)")
     add("--out", type=Path, required=True, help="output folder")
     add("--fps", type=float, choices=(60.0, 120.0), help="output rate (default: the file's)")
-    add("--map", type=Path, help="joint map file, '<bvh_joint> <smpl_joint>' lines")
-    add("--scale", type=float, default=CMU_UNIT_M, help="metres per BVH unit (default: CMU's)")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--map", type=Path, help="joint map file, '<bvh_joint> <smpl_joint>' lines")
+    source.add_argument(
+        "--smpl",
+        action="store_true",
+        help="a BVH written by mmar (mmar reconstruct --bvh): SMPL joint names, centimetres, "
+        "zero pose = rest pose",
+    )
+    add("--scale", type=float, help="metres per BVH unit (default: CMU's, or 0.01 with --smpl)")
     add("--rest-pose", action="store_true", help="calibrate on the zero pose, keep frame 0")
     add("--floor", action="store_true", help="shift each clip so its lowest foot is at z = 0")
     return parser
@@ -107,7 +120,8 @@ def _parser() -> argparse.ArgumentParser:
 def cli(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        joint_map = CMU_MAP if args.map is None else read_joint_map(args.map)
+        preset = SMPL_MAP if args.smpl else CMU_MAP
+        joint_map = preset if args.map is None else read_joint_map(args.map)
     except BvhError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -115,15 +129,15 @@ def cli(argv: list[str] | None = None) -> int:
     if not jobs:
         print(f"error: no .bvh files in {', '.join(map(str, args.inputs))}", file=sys.stderr)
         return 2
+    scale = (SMPL_UNIT_M if args.smpl else CMU_UNIT_M) if args.scale is None else args.scale
+    # An mmar BVH has no added T-pose: its zero pose is the rest pose and frame 0 is motion.
+    calibration = None if args.rest_pose or args.smpl else 0
     written: dict[Path, Path] = {}
     for path, out in jobs:
         try:
             if out in written:
                 raise BvhError(path, f"same output {out} as {written[out]}: rename one of them")
-            calibration = None if args.rest_pose else 0
-            frames, fps = import_bvh(
-                path, out, args.fps, joint_map, args.scale, calibration, args.floor
-            )
+            frames, fps = import_bvh(path, out, args.fps, joint_map, scale, calibration, args.floor)
         except (SequenceError, OSError) as err:
             print(f"FAILED {err}", file=sys.stderr)
             continue
