@@ -25,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lookaheads", type=int, nargs="+", default=[0, 5, 10, 20, 40],
         help="bidirectional MRN lookaheads (frames) to compare with the whole recording",
     )  # fmt: skip
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2],
+        help="torch intra-op threads (one step is small: a second thread mostly waits for the first)",
+    )  # fmt: skip
     parser.add_argument("--clips", type=Path, help="also time mmar reconstruct on this folder")
 
 
@@ -73,19 +77,21 @@ def run(args: argparse.Namespace) -> dict:
     whole = model.reconstruct(poses)
     result = {
         "model": Path(args.model).name, "frames": len(poses), "causal": model.causal,
-        "torch_threads": torch.get_num_threads(),
         "reconstruct_s": time.perf_counter() - started,
     }  # fmt: skip
     lookaheads = [0] if model.causal else args.lookaheads
     result["stream"] = {}
-    for lookahead in lookaheads:
-        streamed, ms = _stream(model, poses, lookahead)
-        steady = ms[model.window :]  # after the padded start
-        result["stream"][str(lookahead)] = {
-            "latency_frames": 0 if model.causal else lookahead,
-            "step_ms_median": float(np.median(steady)), "step_ms_p99": float(np.percentile(steady, 99)),
-            "step_ms_max": float(steady.max()), **_difference_mm(streamed, whole),
-        }  # fmt: skip
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for lookahead in lookaheads:
+            streamed, ms = _stream(model, poses, lookahead)
+            steady = ms[model.window :]  # after the padded start
+            result["stream"][f"threads{threads}-lookahead{lookahead}"] = {
+                "latency_frames": 0 if model.causal else lookahead,
+                "step_ms_median": float(np.median(steady)),
+                "step_ms_p99": float(np.percentile(steady, 99)),
+                "step_ms_max": float(steady.max()), **_difference_mm(streamed, whole),
+            }  # fmt: skip
     if args.clips:
         from mmar.reconstruct import _jobs, reconstruct_file
 
