@@ -208,3 +208,16 @@ def test_the_readme_example_runs(records, tmp_path, monkeypatch):
     assert (tmp_path / "take_body.npz").is_file()
     streamed = [p for p in scope["final"]] + [scope["pose"]]
     assert all(p.positions.shape == (22, 3) for p in streamed)
+
+
+@pytest.mark.parametrize("ablation", ["no_sac", "no_tmt", "spatial", "two_scales", "continuous_ae"])
+def test_every_ablation_reconstructs_and_streams(tmp_path, ablation):
+    """With the whole past and future in its window the stream is the whole-recording pass."""
+    cfg = compose("train", [*TINY, f"ablation={ablation}", *job_overrides(tmp_path)])
+    model = mmar.load(run(cfg)["path"])
+    poses = _poses(model)
+    whole = model.reconstruct(poses)
+    assert np.isfinite(whole.positions).all()
+    frames = _streamed(model, poses, lookahead=len(poses), context=len(poses))[1]
+    for t, pose in frames.items():
+        np.testing.assert_allclose(pose.rotations, whole.rotations[t], atol=TOLERANCE)
