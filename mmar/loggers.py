@@ -14,6 +14,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from mmar.paths import cache_dir as default_cache_dir
+from mmar.utils import safe_stem
 
 # what a shared W&B config must not carry: one machine's folders
 MACHINE = ("paths", "hydra")
@@ -208,7 +209,7 @@ def output_dir(cfg: DictConfig) -> Path:
     try:
         return Path(cfg.paths.output_dir)
     except Exception:  # composed outside a Hydra job: the hydra: resolver has nothing to read
-        return cache_root(cfg) / "outputs" / run_label(cfg)
+        return cache_root(cfg) / "outputs" / safe_stem(run_label(cfg))
 
 
 def cache_root(cfg: DictConfig) -> Path:

@@ -41,10 +41,12 @@ COMMON = {"seed", "progress", "family", "stages", "meta", "paths", "prepare", "d
           "logger", "eval", "weights", "hydra"}  # fmt: skip
 
 # What Lightning says about every fit that is expected here: the frozen upstream models are in eval
-# mode on purpose, the store is memory-mapped (loader workers are optional), tiny runs log rarely.
+# mode on purpose, the store is memory-mapped (loader workers are optional), tiny runs log rarely,
+# and a mid-epoch resume is exact (the DataModule restores its loader, mmar.data.resumable).
 for message in (
     ".*module\\(s\\) in eval mode.*", ".*does not have many workers.*",
     ".*smaller than the logging interval.*", ".*isinstance\\(treespec, LeafSpec\\).*",
+    ".*resuming from a checkpoint that ended before the epoch ended.*",
 ):  # fmt: skip
     warnings.filterwarnings("ignore", message=message)
 
@@ -74,6 +76,7 @@ class StageRun:
     cached: bool
     seconds: float
     parameters: int
+    resumed: dict | None = None  # the checkpoint an interrupted training continued from
 
 
 def trainable_parameters(module: nn.Module) -> int:
@@ -133,7 +136,8 @@ def run_stage(
                 name, info.get("parameters", 0), info.get("wandb_run") or str(entry.path),
                 history=entry.history_file,
             )  # fmt: skip
-            return StageRun(entry, True, 0.0, info.get("parameters", 0))
+            # a cached stage's record still says whether its training was resumed
+            return StageRun(entry, True, 0.0, info.get("parameters", 0), info.get("resumed"))
         log.info("stage %s: training, %d epochs (%s)", name, fit["epochs"], entry.path)
         started = time.perf_counter()
         L.seed_everything(cfg.seed, workers=True)
@@ -143,14 +147,17 @@ def run_stage(
         module = stage_cls(section, dataset_info(store, cfg.data), **upstream, **extra)
         stage_loggers = [*loggers(name), StageHistory(entry.history_file)]
         trainer = make_trainer(entry, cfg.trainer, fit, stage_loggers, progress=cfg.progress)
-        fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer)
+        resumed = fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer)
         seconds = time.perf_counter() - started
         log.info("stage %s: trained in %.0f s", name, seconds)
         parameters = trainable_parameters(module)
-        info = {"parameters": parameters, "seconds": seconds, "epochs": fit["epochs"]}
+        info = {
+            "parameters": parameters, "seconds": seconds, "epochs": fit["epochs"],
+            "resumed": resumed,
+        }  # fmt: skip
         entry.save(module.export(), {**info, "wandb_run": loggers.run_reference()})
         loggers.stage_done(name, parameters, None)
-    return StageRun(entry, cached=False, seconds=seconds, parameters=parameters)
+    return StageRun(entry, False, seconds, parameters, resumed)
 
 
 def trained_stages(cfg: DictConfig, store: MotionStore) -> dict[str, StageRun]:
@@ -236,10 +243,13 @@ def _check_config(cfg: DictConfig) -> Family:
 
 
 def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
-    """Prepare, train every stage of ``cfg.stages`` (or reuse it), evaluate, write the record."""
+    """Prepare, train every stage of ``cfg.stages`` (or reuse it), evaluate, write the record.
+
+    Test metrics that are not all finite make the record ``failed`` (:func:`train_record`) and
+    raise :class:`mmar.results.RunFailed` carrying it, after it is written."""
     from mmar.eval.evaluate import Evaluator
     from mmar.loggers import output_dir
-    from mmar.results import train_record
+    from mmar.results import RunFailed, train_record
 
     started = time.perf_counter()
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.seed"):
@@ -273,6 +283,9 @@ def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
     record = train_record(
         cfg, family, store, data_fingerprint(store, cfg.data), runs, result, timings
     )
+    if record["status"] != "ok":  # non-finite test metrics: recorded as failed, the job fails
+        loggers.final(record)
+        raise RunFailed(record)
     if loggers.run() is not None:
         loggers.image("test/reconstruction", *reconstruction(evaluator, store, result, loggers))
     loggers.final(record)

@@ -3,6 +3,12 @@
 A record is a plain dict with at least ``id``, ``kind`` (``evaluate``, ``train``, ...), ``created``,
 ``versions`` and ``git_commit``; :func:`new_record` fills those, the caller adds the rest. Records
 are written atomically and hold strict JSON: a metric without a value (NaN) is stored as ``null``.
+
+A training run whose test metrics are not all finite did not produce a model: its record has
+``status: "failed"``, an ``error`` and ``nonfinite`` naming the metrics and the test sequences with
+non-finite values (:func:`nonfinite_values`), and :func:`mmar.pipeline.run` raises :class:`RunFailed`
+with it, which ``train.py`` reports as any failure (exit 1; :func:`failure_record` returns the record
+already written rather than a second one).
 """
 
 from __future__ import annotations
@@ -128,6 +134,56 @@ def comparability_key(config: Mapping[str, Any], data_fingerprint: str | None = 
     return stable_hash({"config": sections, "data": data_fingerprint})
 
 
+SHOWN_SEQUENCES = 5  # named in a failed run's error; all are in its ``nonfinite``
+
+
+class RunFailed(RuntimeError):
+    """A run that finished but failed (non-finite test metrics); ``record`` is its written record."""
+
+    def __init__(self, record: Mapping[str, Any]):
+        self.record = dict(record)
+        super().__init__(record.get("error", "the run failed"))
+
+
+def _finite(value: Any) -> bool:
+    try:
+        return math.isfinite(float(value))
+    except (TypeError, ValueError):
+        return False
+
+
+def nonfinite_values(metrics: Mapping[str, Any], per_sequence) -> dict[str, Any] | None:
+    """None when every test metric is finite; else the metrics that are not and, per test
+    sequence (``per_sequence`` rows: ``name`` and numbers), its columns that are not.
+
+    The run's status follows the metrics alone: a sequence too short for a metric may score NaN
+    in its row (no term to average), which the metric's total leaves out."""
+    bad_metrics = [name for name, value in metrics.items() if not _finite(value)]
+    if not bad_metrics:
+        return None
+    sequences = {}
+    for index, row in enumerate(per_sequence.to_dict("records")):
+        columns = [c for c, v in row.items() if c != "name" and not _finite(v)]
+        if columns:
+            sequences[str(row.get("name", f"#{index}"))] = columns
+    return {"metrics": bad_metrics, "sequences": sequences}
+
+
+def _nonfinite_error(found: Mapping[str, Any]) -> str:
+    sequences = found["sequences"]
+    named = [
+        f"{name} ({', '.join(cols)})" for name, cols in list(sequences.items())[:SHOWN_SEQUENCES]
+    ]
+    if len(sequences) > SHOWN_SEQUENCES:
+        named.append(f"and {len(sequences) - SHOWN_SEQUENCES} more (the record's 'nonfinite')")
+    where = (
+        f"non-finite values in {len(sequences)} test sequence(s): {'; '.join(named)}"
+        if sequences
+        else "every sequence's values are finite"
+    )
+    return f"test metrics not finite ({', '.join(found['metrics'])}); {where}"
+
+
 def train_record(
     cfg, family, store, fingerprint: str, runs: Mapping, result, timings: dict
 ) -> dict:
@@ -143,12 +199,16 @@ def train_record(
         "variant": m["variant"], "counts": m["counts"], "frames": m["frames"], "store": str(store.path),
         "fingerprint": fingerprint, "tracked_joints": m["tracked_joints"],
         "synthetic": cfg.data.get("source") == "synthetic",
+        # listed vs kept per split: a split that lost sequences in preparation shows it here
+        "listed": m.get("listed", m["counts"]),
+        "failed": m.get("failed", {s: m.get("listed", m["counts"])[s] - n for s, n in m["counts"].items()}),
     }  # fmt: skip
     record = new_record(
         "train", run_label(cfg), status="ok", meta=plain(cfg.meta), seed=int(cfg.seed), data=data,
         metrics=result.metrics, per_sequence=result.per_sequence.to_dict("records"),
         stages={n: {"key": r.entry.key, "path": str(r.entry.path), "cached": r.cached,
-                    "seconds": r.seconds, "parameters": r.parameters} for n, r in runs.items()},
+                    "seconds": r.seconds, "parameters": r.parameters,
+                    "resumed": r.resumed} for n, r in runs.items()},
         parameters={"counted": sum(runs[n].parameters for n in family.counted if n in runs),
                     **{n: r.parameters for n, r in runs.items()}},
         timings=timings, eval={"protocol": cfg.eval.protocol, "frames": result.frames,
@@ -156,14 +216,21 @@ def train_record(
         config=OmegaConf.to_container(cfg, resolve=True),
     )  # fmt: skip
     record["comparable"] = comparability_key(record["config"], fingerprint)
+    found = nonfinite_values(result.metrics, result.per_sequence)
+    if found is not None:  # no usable model: recorded as failed, saying where the values broke
+        record.update(status="failed", error=_nonfinite_error(found), nonfinite=found)
     record["path"] = str(write_record(record, results_dir(cfg) / "runs"))
     return record
 
 
 def failure_record(cfg, error: BaseException, status: str = "failed") -> dict:
     """The record of a job that failed (or was ``interrupted``): its config and the error, so a
-    sweep's gap shows (``mmar tables --failed``)."""
+    sweep's gap shows (``mmar tables --failed``). A :class:`RunFailed` error already carries its
+    written record: that one is returned, and no second record is written."""
     import traceback
+
+    if isinstance(error, RunFailed) and error.record.get("path"):
+        return error.record
 
     from omegaconf import OmegaConf
 

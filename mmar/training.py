@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from collections.abc import Mapping, Sequence
+from datetime import timedelta
 from typing import Any
 
 import lightning as L
@@ -20,7 +21,7 @@ from lightning.pytorch.callbacks import (
     TQDMProgressBar,
 )
 
-from mmar.stage_cache import StageEntry
+from mmar.stage_cache import StageEntry, resume_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,57 @@ class StageProgressBar(TQDMProgressBar):
         )
 
 
+class MidEpochCheckpoint(ModelCheckpoint):
+    """A checkpoint within an epoch (every n steps or minutes), never on an epoch's last batch: the
+    epoch-end one follows it there, after validation, which a resume must not skip."""
+
+    def on_train_batch_end(self, trainer: L.Trainer, *args, **kwargs) -> None:
+        if not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+            super().on_train_batch_end(trainer, *args, **kwargs)
+
+    # Epoch and training ends belong to the epoch-end checkpoint: Lightning would also write a
+    # full "last" file there for a callback that has not saved yet.
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        pass
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        pass
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        pass
+
+
+def checkpoint_callbacks(entry: StageEntry, fit: Mapping[str, Any]) -> list[ModelCheckpoint]:
+    """The epoch-end checkpoint and, when ``fit`` asks for them, step and wall-time ones.
+
+    Each keeps only its newest file and a ``last*.ckpt`` link to it, moved only once a new file is
+    complete: a kill while one is written leaves every link on a whole file, and the resume takes
+    the newest (:attr:`mmar.stage_cache.StageEntry.last_checkpoint`).
+    """
+    common = dict(
+        dirpath=entry.checkpoint_dir, save_top_k=1, save_last="link", enable_version_counter=False
+    )
+    callbacks = [
+        ModelCheckpoint(filename="{epoch}-{step}", every_n_epochs=1, save_on_train_epoch_end=True,
+                        **common),
+    ]  # fmt: skip
+    if fit.get("checkpoint_every_steps"):
+        every = int(fit["checkpoint_every_steps"])
+        callbacks.append(
+            MidEpochCheckpoint(filename="steps-{epoch}-{step}", every_n_train_steps=every, **common)
+        )
+    if fit.get("checkpoint_every_minutes"):
+        interval = timedelta(minutes=float(fit["checkpoint_every_minutes"]))
+        callbacks.append(
+            MidEpochCheckpoint(
+                filename="time-{epoch}-{step}", train_time_interval=interval, **common
+            )
+        )
+    for callback in callbacks[1:]:  # a link of its own: last-steps.ckpt, last-time.ckpt
+        callback.CHECKPOINT_NAME_LAST = f"last-{callback.filename.split('-')[0]}"
+    return callbacks
+
+
 def make_trainer(
     entry: StageEntry,
     trainer: Mapping[str, Any],
@@ -57,13 +109,7 @@ def make_trainer(
     progress: bool = True,
 ) -> L.Trainer:
     """A Trainer for one stage: ``trainer`` = hardware (conf/trainer), ``fit`` = the stage's schedule."""
-    # The newest checkpoint only (top-1 without a monitor), and last.ckpt linking to it: a kill while
-    # writing a new one leaves the link on the previous, complete file.
-    steps = fit.get("checkpoint_every_steps")
-    checkpoint = ModelCheckpoint(
-        dirpath=entry.checkpoint_dir, filename="{epoch}-{step}", save_top_k=1, save_last="link",
-        every_n_epochs=None if steps else 1, every_n_train_steps=steps, save_on_train_epoch_end=True,
-    )  # fmt: skip
+    checkpoints = checkpoint_callbacks(entry, fit)
     return L.Trainer(
         accelerator=trainer.get("accelerator", "cpu"),
         devices=trainer.get("devices", 1),
@@ -75,7 +121,7 @@ def make_trainer(
         logger=list(loggers) if loggers else False,
         # the learning rate beside the losses, wherever they are logged
         callbacks=[
-            checkpoint,
+            *checkpoints,
             *([LearningRateMonitor("step")] if loggers else []),
             *([StageProgressBar(entry.name)] if progress else []),
             *callbacks,
@@ -94,13 +140,27 @@ def fit_stage(
     datamodule: L.LightningDataModule,
     entry: StageEntry,
     trainer: L.Trainer,
-) -> None:
-    """Fit, resuming from the entry's last checkpoint if an earlier run was interrupted."""
-    resume = entry.last_checkpoint
+) -> dict | None:
+    """Fit, resuming from the entry's last checkpoint if an earlier run was interrupted (and the
+    checkpoint reads back: a damaged one is moved aside with a warning, and training starts over).
+
+    Returns where it resumed (checkpoint file, epoch, global step), or None for a fresh start.
+    """
+    resume = resume_checkpoint(entry)
+    resumed = None
     if resume is not None:
-        log.info("stage %s: resuming from %s", entry.name, resume)
+        saved = torch.load(resume, map_location="cpu", weights_only=True, mmap=True)
+        resumed = {
+            "checkpoint": resume.resolve().name, "epoch": int(saved.get("epoch", 0)),
+            "step": int(saved.get("global_step", 0)),
+        }  # fmt: skip
+        log.info(
+            "stage %s: resuming from %s (epoch %d, step %d)",
+            entry.name, resumed["checkpoint"], resumed["epoch"] + 1, resumed["step"],
+        )  # fmt: skip
     trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
     if trainer.interrupted:
         raise KeyboardInterrupt(
             f"stage {entry.name} interrupted; rerun to resume from its checkpoint"
         )
+    return resumed

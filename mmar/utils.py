@@ -1,4 +1,4 @@
-"""Small shared helpers: atomic writes, stable hashing, JSON."""
+"""Small shared helpers: atomic writes, stable hashing, JSON, names kept under their root."""
 
 from __future__ import annotations
 
@@ -7,11 +7,12 @@ import hashlib
 import io
 import json
 import os
+import re
 import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 
@@ -36,6 +37,35 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+def relative_name(name: str, what: str, root: str | Path | None = None) -> str:
+    """``name`` as a clean relative POSIX path (``CMU/./s1//x.npz`` -> ``CMU/s1/x.npz``), so two
+    spellings of one file compare equal. An absolute name, a ``..`` part or an empty name raise
+    ValueError naming ``what`` (where the name came from, e.g. ``train.txt:3``), the name and
+    ``root`` (the folder it must stay under, when known)."""
+    path = PurePosixPath(name)
+    if path.is_absolute():
+        problem = "is absolute"
+    elif ".." in path.parts:
+        problem = "has a '..' part"
+    elif not path.parts:
+        problem = "is empty"
+    else:
+        return path.as_posix()
+    under = root or "the data root"
+    raise ValueError(f"{what}: {name!r} {problem}; a name must be a relative path under {under}")
+
+
+def inside(root: str | Path, name: str, what: str) -> Path:
+    """``root / name``, refused (ValueError naming ``what``, the name and the root) unless the
+    name is relative (:func:`relative_name`) and, symbolic links resolved, stays under ``root``."""
+    base = Path(root).resolve()
+    relative = relative_name(name, what, base)
+    target = (base / relative).resolve()
+    if not target.is_relative_to(base):
+        raise ValueError(f"{what}: {name!r} leads outside {base} (to {target}, through a link)")
+    return Path(root) / relative
 
 
 def write_json(path: str | Path, obj: Any) -> None:
@@ -90,3 +120,12 @@ def read_npz(source: str | Path | bytes, keys: tuple[str, ...] | None = None) ->
                 "holds pickled objects; refusing to unpickle (allow_pickle=False)"
             ) from err
         raise NpzError(f"unreadable array ({err})") from err
+
+
+def safe_stem(text: str) -> str:
+    """``text`` as a file name (a table, a store, a log folder named from content) of letters, digits and ``_.+-``: runs of other characters or of
+    dots become ``-``, leading dots and dashes go (no ``..``, no hidden file), and a changed name
+    gets a hash of the original so two settings never share a file. Safe names (``main_s1``) are
+    kept as they are."""
+    stem = re.sub(r"(?:[^A-Za-z0-9_.+-]|\.{2,})+", "-", text).lstrip(".-")[:100]
+    return stem if stem == text else f"{stem or 'name'}-{stable_hash(text, 8)}"

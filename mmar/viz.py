@@ -44,16 +44,29 @@ GREY = ("0.7",) * len(BONES)  # ground truth behind a prediction drawn over it
 ANIMATION_FPS = 20.0  # GIF/MP4 frame rate by default: smooth enough, and small files
 HALF_WIDTH = 0.8  # metres shown around the pelvis in the close-up views
 _LEFT, _RIGHT = JOINT_INDEX["left_hip"], JOINT_INDEX["right_hip"]
+FARTHEST_M = 1e6  # metres: a body with a joint farther from the origin is refused, not drawn
 
 
 def joint_positions(
     npz_path: str | Path, skeleton: Skeleton | None = None
 ) -> tuple[np.ndarray, float]:
-    """World joint positions ``[N, 22, 3]`` (m, Z-up) of an AMASS-format file, and its frame rate."""
+    """World joint positions ``[N, 22, 3]`` (m, Z-up) of an AMASS-format file, and its frame rate.
+
+    Raises ValueError naming the file when a joint lies beyond :data:`FARTHEST_M` (far beyond any
+    capture; from ~1e16 m rounding swallows the body and every view degenerates, which matplotlib
+    reports only as "Singular matrix").
+    """
     sequence = load_sequence(npz_path)
     skeleton = skeleton or Skeleton.smplh_male()
     local = axis_angle_to_rotmat(torch.from_numpy(sequence.poses))
     _, positions = skeleton.forward_kinematics(local, torch.from_numpy(sequence.trans))
+    farthest = float(positions.abs().max()) if positions.numel() else 0.0
+    if not farthest <= FARTHEST_M:  # NaN too
+        raise ValueError(
+            f"{npz_path}: cannot draw: joints reach {farthest:.3g} m from the origin (at most "
+            f"{FARTHEST_M:g} m drawable); its trans, or the body model's rest joints, are not in "
+            "metres or are corrupt"
+        )
     return positions.numpy(), sequence.source_fps
 
 

@@ -109,7 +109,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     output, _ = again.communicate(timeout=600)
     assert again.returncode == 0, output
     log = (tmp_path / "out2" / "train.log").read_text()
-    assert "resuming from" in log and "last.ckpt" in log
+    assert "resuming from epoch=" in log  # the file last.ckpt linked to, with its epoch and step
     with open(tmp_path / "out2" / "tokenizer" / "version_0" / "metrics.csv") as rows:
         epochs = [int(row["epoch"]) for row in csv.DictReader(rows) if row["epoch"]]
     assert min(epochs) > 0, "the rerun started again from the first epoch"
@@ -154,6 +154,8 @@ def test_records_are_strict_json_with_what_tables_need(tmp_path):
         assert key in saved, key
     assert saved["data"]["protocol"] == "synthetic" and saved["config"]["seed"] == 0
     assert len(saved["per_sequence"]) == saved["data"]["counts"]["test"]
+    assert saved["data"]["listed"] == saved["data"]["counts"]  # nothing lost in preparation
+    assert saved["data"]["failed"] == {"train": 0, "test": 0}
 
 
 def test_wandb_runs_offline_and_logs_every_stage(tmp_path, monkeypatch):

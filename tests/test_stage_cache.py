@@ -5,6 +5,7 @@ import torch
 
 from mmar.models.refiner import MotionRefiner, RefinerConfig
 from mmar.stage_cache import locked, stage_entry
+from mmar.utils import file_digest
 
 
 def test_key_depends_on_config_data_and_upstream(tmp_path):
@@ -26,7 +27,11 @@ def test_save_marks_done_and_keeps_info(tmp_path):
     assert not entry.done and entry.info == {}
     network = MotionRefiner(RefinerConfig(hidden=8, layers=1))
     entry.save(network, {"parameters": 2})
-    assert entry.done and entry.info == {"parameters": 2}
+    digest = {
+        "model_sha256": file_digest(entry.model_file),
+        "model_bytes": entry.model_file.stat().st_size,
+    }
+    assert entry.done and entry.info == {"parameters": 2, **digest}
     loaded = entry.load()
     assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())
     for (name, theirs), ours in zip(

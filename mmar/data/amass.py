@@ -2,6 +2,19 @@
 
 Every problem with a file raises :class:`SequenceError`, whose message names the file and the
 problem, so a batch job can list failures and go on.
+
+Values. The store holds float32 (:mod:`mmar.data.store`), so every array is checked after that
+conversion (:func:`check_values`): ``1e200`` is finite in float64 and Inf in the store. Values must
+also be physically possible. The bounds (one place, shared by the BVH, device and recording
+readers) are far beyond any real capture and well inside float32's precise range:
+
+- :data:`MAX_POSITION_M` = 1000 m for any translation or position. AMASS captures span a few metres
+  and VR play spaces tens; 1 km is absurd for one take of one body. float32 still resolves 0.06 mm
+  there, so nothing below the bound loses precision in the store.
+- :data:`MAX_ANGLE_RAD` = 1000 rad for an axis-angle magnitude (~159 turns). Axis-angle is 2 pi
+  periodic and AMASS files may store angles unwrapped (past pi, e.g. a root that keeps spinning),
+  so the bound is not pi but a value no capture reaches by turning; float32 still resolves 6e-5
+  rad (0.003 deg) there.
 """
 
 from __future__ import annotations
@@ -23,6 +36,9 @@ MIN_FRAMES = 2  # after the stride: one frame is dropped for velocities, one mus
 # SMPL+H G names its rate `mocap_framerate`, SMPL-X G `mocap_frame_rate`.
 _FPS_KEYS = ("mocap_framerate", "mocap_frame_rate")
 _POSE_WIDTHS = {156: "SMPL+H", 165: "SMPL-X"}  # both start with root (0:3) and body (3:66)
+STORE_DTYPE = np.float32  # what mmar.data.store keeps every feature as
+MAX_POSITION_M = 1000.0  # any translation or position (see the module docstring)
+MAX_ANGLE_RAD = 1000.0  # any axis-angle magnitude; angles may be unwrapped (module docstring)
 
 
 class SequenceError(ValueError):
@@ -31,6 +47,72 @@ class SequenceError(ValueError):
     def __init__(self, path: str | Path, problem: str):
         self.path, self.problem = str(path), problem
         super().__init__(f"{path}: {problem}")
+
+
+@dataclass(frozen=True)
+class Bound:
+    """A physical bound on the magnitude of value vectors, for :func:`check_values`' messages."""
+
+    limit: float
+    unit: str
+    name: str
+
+
+POSITION = Bound(MAX_POSITION_M, "m", "MAX_POSITION_M")
+ANGLE = Bound(MAX_ANGLE_RAD, "rad", "MAX_ANGLE_RAD")
+
+
+def check_real(
+    path: str | Path, name: str, values: np.ndarray, error: type[SequenceError] = SequenceError
+) -> None:
+    """``values`` hold real numbers (integers or floats: not strings, booleans, complex)."""
+    dtype = np.asarray(values).dtype
+    if not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)):
+        raise error(path, f"{name} has dtype {dtype}, expected numbers")
+
+
+def check_values(
+    path: str | Path,
+    name: str,
+    values: np.ndarray,
+    bound: Bound | None = None,
+    error: type[SequenceError] = SequenceError,
+    rows: np.ndarray | None = None,
+    row: str = "frame",
+) -> None:
+    """Raise ``error(path, ...)`` unless ``values`` (``[N, ..., 3]`` vectors for ``bound``, any
+    ``[N, ...]`` without) are finite as :data:`STORE_DTYPE` and every vector's norm is within
+    ``bound``. The message names the first bad ``row`` (``rows[i]`` where given: e.g. the sample
+    indices of the valid samples checked)."""
+    values = np.asarray(values)
+    check_real(path, name, values, error)
+    if values.size == 0:
+        return
+    flat = values.reshape(len(values), -1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        stored = flat.astype(STORE_DTYPE)
+    where = (lambda i: int(i)) if rows is None else (lambda i: int(rows[i]))
+    bad = ~np.isfinite(stored).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        value = flat[i][~np.isfinite(stored[i])][0]
+        if not np.isfinite(value):
+            raise error(path, f"{name} has NaN/Inf (first at {row} {where(i)})")
+        raise error(
+            path,
+            f"{name} has {value:.3g} (first at {row} {where(i)}), which "
+            f"{np.dtype(STORE_DTYPE).name} (the store's dtype) holds as Inf",
+        )
+    if bound is not None:
+        norms = np.linalg.norm(values.reshape(len(values), -1, 3).astype(np.float64), axis=-1)
+        far = (norms > bound.limit).any(axis=1)
+        if far.any():
+            i = int(np.argmax(far))
+            raise error(
+                path,
+                f"{name} has magnitude {norms[i].max():.3g} {bound.unit}, beyond {bound.name} = "
+                f"{bound.limit:g} {bound.unit} (first at {row} {where(i)})",
+            )
 
 
 @dataclass(frozen=True)
@@ -59,8 +141,14 @@ def frame_stride(fps: float) -> int:
     return max(1, round(fps / TARGET_FPS))
 
 
-def _decode_gender(value: np.ndarray) -> str:
-    item = value.item() if value.shape == () else value.reshape(-1)[0]
+def _decode_gender(path: Path, value: np.ndarray) -> str:
+    if value.size != 1 or value.dtype.kind not in "US":
+        raise SequenceError(
+            path,
+            f"gender must be one string ('male', 'female' or 'neutral'), got {value.size} "
+            f"value(s) of dtype {value.dtype}",
+        )
+    item = value.reshape(-1)[0].item()
     if isinstance(item, bytes):
         item = item.decode("utf-8", errors="replace")
     return str(item).strip().lower()
@@ -105,15 +193,15 @@ def load_sequence(path: str | Path, data: bytes | None = None) -> AmassSequence:
     for name, arr in (("poses", poses), ("trans", trans)):
         if not np.issubdtype(arr.dtype, np.floating):
             raise SequenceError(path, f"{name} has dtype {arr.dtype}, expected floats")
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            frame = int(np.argwhere(bad)[0, 0])
-            raise SequenceError(path, f"{name} has NaN/Inf (first at frame {frame})")
+    check_values(path, "poses", poses.reshape(len(poses), -1, 3), ANGLE)
+    check_values(path, "trans", trans, POSITION)
     if poses.shape[0] // frame_stride(fps) < MIN_FRAMES:
         raise SequenceError(path, f"too few frames ({poses.shape[0]} at {fps:g} Hz)")
 
-    gender = _decode_gender(arrays["gender"]) if "gender" in arrays else "neutral"
-    betas = arrays.get("betas", np.zeros(16)).astype(np.float64).reshape(-1)
+    gender = _decode_gender(path, arrays["gender"]) if "gender" in arrays else "neutral"
+    betas = arrays.get("betas", np.zeros(16)).reshape(-1)
+    check_values(path, "betas", betas[:, None], row="beta")  # real and finite; unitless
+    betas = betas.astype(np.float64)
     body = poses[:, : 3 * NUM_JOINTS].astype(np.float64).reshape(-1, NUM_JOINTS, 3)
     return AmassSequence(str(path), body, trans.astype(np.float64), gender, fps, betas)
 

@@ -9,6 +9,14 @@ Three steps per device (:func:`device_features`):
    minimiser of ``sum |p_device - p_joint - R_joint t|^2``, as ``R_joint`` is orthogonal) and
    ``R_o`` = the rotation nearest the sum of ``R_joint^T R_device`` (Procrustes: the chordal
    mean). :class:`OffsetFit` holds these sums, so one sequence or a whole training split fits alike.
+   One bad recording must not move a split's offset, so the fit is robust in two ways, neither of
+   which touches clean data: a frame whose device is more than :data:`MAX_DEVICE_DISTANCE_M` from
+   its joint is left out (a controller is held within ~0.5 m of the wrist joint, a headset within
+   ~0.3 m of the head joint: 1 m is generous, and beyond it the device is not on that joint); and
+   from :data:`MIN_RECORDINGS_TO_COMPARE` recordings on, a recording whose own offset is more than
+   :data:`MAX_OFFSET_SPREAD_M` from the median of the recordings' offsets, or rotated more than
+   :data:`MAX_OFFSET_SPREAD_DEG` from their median rotation, is left out (logged): a grip or headset fit
+   varies by centimetres and degrees between sessions, a misregistered world by much more.
 2. **Resampling** onto the body's 60 fps frame times (:func:`resample`): positions linearly,
    rotations by slerp (``R_a exp(w log(R_a^T R_b))``), between the valid samples around each frame.
 3. **Validity.** A frame is observed when valid samples bracket it no more than ``max_gap`` apart
@@ -24,6 +32,7 @@ before.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -45,7 +54,12 @@ from mmar.data.device import DEVICE_JOINTS, DeviceSequence, get_adapter, with_ma
 from mmar.data.features import MotionFeatures, compute_features, tracker_features
 from mmar.layout import TRACKER_DIM
 
+log = logging.getLogger(__name__)
 OFFSET_MODES = ("train", "sequence", "fixed")
+MAX_DEVICE_DISTANCE_M = 1.0  # device to its joint: controller ~0.5 m, headset ~0.3 m at most
+MAX_OFFSET_SPREAD_M = 0.2  # a recording's offset translation from the recordings' median
+MAX_OFFSET_SPREAD_DEG = 45.0  # a recording's offset rotation from the recordings' median
+MIN_RECORDINGS_TO_COMPARE = 3  # fewer have no majority to tell the odd one
 FILL_MODES = ("interpolate", "hold")
 JOINT_DEVICES = {joint: device for device, joint in DEVICE_JOINTS.items()}
 
@@ -91,33 +105,105 @@ class Offset:
         return joint, position - joint @ _f64(self.translation).to(position)
 
 
+@dataclass(frozen=True)
+class _Part:
+    """One recording's sums (one :meth:`OffsetFit.add`), kept to compare recordings."""
+
+    source: str
+    rotation_sum: np.ndarray
+    translation_sum: np.ndarray
+    count: int
+
+
+def _angles_deg(rotations: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The angle of each ``rotations [K, 3, 3]`` to ``reference [3, 3]``, degrees."""
+    cos = (np.einsum("kij,ij->k", rotations, reference) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 @dataclass
 class OffsetFit:
-    """Sums of the least-squares offset fit; :meth:`add` frames, :meth:`merge` fits, :meth:`solve`."""
+    """Sums of the least-squares offset fit; :meth:`add` frames, :meth:`merge` fits, :meth:`solve`.
+
+    ``rejected`` counts the frames left out for a device beyond :data:`MAX_DEVICE_DISTANCE_M`;
+    ``parts`` keeps each recording's sums, for :meth:`solve` to leave out an odd recording."""
 
     rotation_sum: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     translation_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))
     count: int = 0
+    rejected: int = 0
+    parts: list[_Part] = field(default_factory=list)
 
-    def add(self, joint: tuple[Tensor, Tensor], device: tuple[Tensor, Tensor]) -> None:
-        """Frames where both poses are known: ``(rotations [N, 3, 3], positions [N, 3])`` each."""
+    def add(
+        self, joint: tuple[Tensor, Tensor], device: tuple[Tensor, Tensor], source: str = ""
+    ) -> None:
+        """One recording's frames where both poses are known: ``(rotations [N, 3, 3], positions
+        [N, 3])`` each; ``source`` names it in the log. Frames whose device is not within
+        :data:`MAX_DEVICE_DISTANCE_M` of the joint (or not finite) are left out."""
         r_joint, p_joint = joint
         r_device, p_device = device
+        distance = torch.linalg.vector_norm(p_device - p_joint, dim=-1)
+        keep = (distance <= MAX_DEVICE_DISTANCE_M) & torch.isfinite(r_device).all(-1).all(-1)
+        self.rejected += int((~keep).sum())
+        r_joint, p_joint, r_device, p_device = (x[keep] for x in (*joint, *device))
         local = r_joint.transpose(-1, -2)
-        self.rotation_sum += (local @ r_device).sum(0).numpy()
-        self.translation_sum += (local @ (p_device - p_joint)[..., None])[..., 0].sum(0).numpy()
+        rotation_sum = (local @ r_device).sum(0).numpy()
+        translation_sum = (local @ (p_device - p_joint)[..., None])[..., 0].sum(0).numpy()
+        self.rotation_sum += rotation_sum
+        self.translation_sum += translation_sum
         self.count += len(r_joint)
+        self.parts.append(_Part(source, rotation_sum, translation_sum, len(r_joint)))
 
     def merge(self, other: OffsetFit) -> None:
         self.rotation_sum += other.rotation_sum
         self.translation_sum += other.translation_sum
         self.count += other.count
+        self.rejected += other.rejected
+        self.parts.extend(other.parts)
+
+    def outliers(self) -> list[tuple[_Part, str]]:
+        """The recordings whose own offset is far from the others' (see the module doc), each
+        with why; none with fewer than :data:`MIN_RECORDINGS_TO_COMPARE` recordings. The centre
+        is robust: the median translation, and the rotation nearest the elementwise median of the
+        recordings' rotations."""
+        parts = [p for p in self.parts if p.count > 0]
+        if len(parts) < MIN_RECORDINGS_TO_COMPARE:
+            return []
+        sums = _f64(np.stack([p.rotation_sum for p in parts]))
+        rotations = roma.special_procrustes(sums).numpy()
+        translations = np.stack([p.translation_sum / p.count for p in parts])
+        centre = roma.special_procrustes(_f64(np.median(rotations, axis=0))).numpy()
+        shifts = np.linalg.norm(translations - np.median(translations, axis=0), axis=1)
+        turns = _angles_deg(rotations, centre)
+        odd = (shifts > MAX_OFFSET_SPREAD_M) | (turns > MAX_OFFSET_SPREAD_DEG)
+        return [
+            (parts[i], f"{shifts[i]:.3g} m and {turns[i]:.3g} deg from the others' offset")
+            for i in np.flatnonzero(odd)
+        ]
 
     def solve(self) -> Offset:
         if self.count == 0:
-            raise ValueError("offset fit: no observed frame to estimate an offset from")
-        rotation = roma.special_procrustes(_f64(self.rotation_sum)).numpy()
-        return Offset(rotation, self.translation_sum / self.count)
+            beyond = (
+                f" ({self.rejected} frames with the device more than MAX_DEVICE_DISTANCE_M = "
+                f"{MAX_DEVICE_DISTANCE_M:g} m from its joint left out)"
+                if self.rejected
+                else ""
+            )
+            raise ValueError(f"offset fit: no observed frame to estimate an offset from{beyond}")
+        outliers = self.outliers()
+        if not outliers:  # every recording agrees: the sums over all of them, as they are
+            rotation = roma.special_procrustes(_f64(self.rotation_sum)).numpy()
+            return Offset(rotation, self.translation_sum / self.count)
+        for part, why in outliers:
+            log.warning("offset fit leaves out %s: %s", part.source or "a recording", why)
+        odd = {id(part) for part, _ in outliers}
+        kept = [p for p in self.parts if id(p) not in odd]
+        if not any(p.count for p in kept):
+            raise ValueError("offset fit: the recordings disagree on the offset, none is typical")
+        rotation_sum = np.sum([p.rotation_sum for p in kept], axis=0)
+        translation_sum = np.sum([p.translation_sum for p in kept], axis=0)
+        rotation = roma.special_procrustes(_f64(rotation_sum)).numpy()
+        return Offset(rotation, translation_sum / sum(p.count for p in kept))
 
 
 @dataclass
@@ -223,6 +309,7 @@ def fit_offsets(
         fits[device].add(
             (global_rot[keep, joint], positions[keep, joint]),
             (at.rotation[keep], at.position[keep]),
+            seq.path,
         )
     return fits
 

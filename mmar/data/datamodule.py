@@ -12,12 +12,14 @@ across runs and machines); ``val_on_test=True`` validates on the test split as t
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 
 import lightning as L
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from mmar.data.resumable import ResumableLoader
 from mmar.data.store import MotionStore, StoreError, StoreSplit
 
 
@@ -48,6 +50,8 @@ class WindowDataset(Dataset):
     ):
         lengths = split.lengths[sequences]
         self.split, self.window, self.per_sequence = split, window, windows_per_sequence
+        self.before_draw: Callable[[], None] | None = None  # set by a ResumableLoader
+        self.after_draw: Callable[[], None] | None = None
         self.sequences = sequences[lengths >= window]
         if len(self.sequences) == 0:
             raise StoreError(f"{split.path}: no training sequence has {window} frames")
@@ -60,7 +64,12 @@ class WindowDataset(Dataset):
         starts = self.split.offsets[seq]
         room = self.split.offsets[seq + 1] - starts - self.window + 1
         # torch's generator: seeded per worker and per epoch by Lightning's seed_everything(workers=True).
+        # The hooks let a ResumableLoader replay this draw after a restart (mmar.data.resumable).
+        if self.before_draw is not None:
+            self.before_draw()
         starts = starts + (torch.rand(len(seq)).numpy() * room).astype(np.int64)
+        if self.after_draw is not None:
+            self.after_draw()
         frames = (starts[:, None] + np.arange(self.window)).reshape(-1)
         return {
             key: torch.from_numpy(np.ascontiguousarray(arr[frames])).reshape(
@@ -130,7 +139,25 @@ class MotionDataModule(L.LightningDataModule):
         return WindowDataset(split, self.train_sequences, self.window, self.windows_per_sequence)
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_dataset(), shuffle=True, batch_size=self.batch_size)
+        # shuffled exactly as DataLoader(shuffle=True), and resumable at any step
+        self._train_loader = ResumableLoader(
+            self.train_dataset(), self.batch_size, self._take_resume, num_workers=self.num_workers,
+            pin_memory=self.pin_memory, collate_fn=_as_batch, persistent_workers=self.num_workers > 0,
+        )  # fmt: skip
+        return self._train_loader
+
+    # A checkpoint keeps where the training loader is, and a resumed run's loader starts there.
+    def state_dict(self) -> dict:
+        loader = getattr(self, "_train_loader", None)
+        return {} if loader is None else {"train_loader": loader.snapshot()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._resume = state.get("train_loader")
+
+    def _take_resume(self) -> dict | None:
+        """The snapshot to resume from, once: only the loader that iterates first gets it."""
+        saved, self._resume = getattr(self, "_resume", None), None
+        return saved
 
     def val_dataset(self) -> SequenceDataset:
         if self.val_on_test:

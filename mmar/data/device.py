@@ -54,7 +54,14 @@ import roma
 import torch
 from torch import Tensor
 
-from mmar.data.amass import AmassSequence, SequenceError, load_sequence
+from mmar.data.amass import (
+    POSITION,
+    AmassSequence,
+    SequenceError,
+    check_real,
+    check_values,
+    load_sequence,
+)
 from mmar.layout import TRACKER_DIM
 from mmar.utils import NpzError, atomic_write, read_npz
 
@@ -119,9 +126,13 @@ def stream_samples(
     ``keys`` names each of them as the file does (for the messages), ``what`` the stream ("the left
     device"); problems raise ``error(path, problem)``. Returns float64 ``time [N]``, ``rotation
     [N, 3, 3]`` (identity where not valid) and ``position [N, 3]``. Tracker recordings
-    (:mod:`mmar.data.recording`) share these checks.
+    (:mod:`mmar.data.recording`) share these checks. A valid sample's position must be finite as
+    float32 (the store's dtype) and within :data:`mmar.data.amass.MAX_POSITION_M` of the origin;
+    what a sample that is not valid holds is ignored.
     """
     time, position, quat, valid = (arrays[f] for f in ("time", "position", "orientation", "valid"))
+    for name in ("time", "position", "orientation"):
+        check_real(path, keys[name], arrays[name], error)
     if time.ndim != 1:
         raise error(path, f"{keys['time']} must be (N,), got {time.shape}")
     n = len(time)
@@ -140,7 +151,11 @@ def stream_samples(
         raise error(path, f"{keys['time']} must be finite and strictly increasing")
     pose = np.concatenate([position, quat], axis=1)[valid]
     if not np.isfinite(pose).all():
-        raise error(path, f"{what} has NaN/Inf in a valid sample")
+        sample = int(np.flatnonzero(valid)[np.argmax(~np.isfinite(pose).all(axis=1))])
+        raise error(path, f"{what} has NaN/Inf in a valid sample (first at sample {sample})")
+    check_values(
+        path, keys["position"], position[valid], POSITION, error, np.flatnonzero(valid), "sample"
+    )
     norm = np.linalg.norm(quat[valid], axis=1)
     if (np.abs(norm - 1) > QUAT_TOLERANCE).any():
         sample = int(np.flatnonzero(valid)[np.argmax(np.abs(norm - 1))])
@@ -187,6 +202,7 @@ def load_device_sequence(path: str | Path, data: bytes | None = None) -> DeviceS
     devices = {device: _device_arrays(path, arrays, device) for device in DEVICES}
     frames = len(body.poses)
     gt_time = arrays.get("gt_time", np.arange(frames) / body.source_fps)
+    check_real(path, "gt_time", gt_time)
     if gt_time.shape != (frames,) or not _increasing(gt_time):
         raise SequenceError(path, f"gt_time must be ({frames},) finite and strictly increasing")
     return DeviceSequence(str(path), devices, body, gt_time.astype(np.float64))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +30,9 @@ from mmar.data.amass import SequenceError, load_sequence
 from mmar.data.calibration import CalibrationConfig, DeviceReader, OffsetFit, fit_offsets
 from mmar.data.device import DEVICE_JOINTS, get_adapter, save_device_sequence
 from mmar.data.gorp_sim import DeviceSimConfig, simulate
-from mmar.data.protocols import ProtocolError, SplitLists, validate_splits
-from mmar.data.sources import ResolvedSource, data_dir, resolve_source
-from mmar.utils import stable_hash, write_json
+from mmar.data.protocols import ProtocolError, SplitLists, read_list, validate_splits
+from mmar.data.sources import ResolvedSource, data_dir, resolve_source, source_failure
+from mmar.utils import inside, stable_hash, write_json
 
 log = logging.getLogger(__name__)
 SIM_VERSION = 1  # bump when gorp_sim.py changes what it writes
@@ -39,14 +40,15 @@ SIM_VERSION = 1  # bump when gorp_sim.py changes what it writes
 
 def device_lists(root: Path, split_dir: str | Path | None = None) -> SplitLists:
     """``train.txt`` / ``test.txt`` in ``split_dir`` (default ``<root>/splits``): one recording per
-    line, relative to ``root``, any file type (an adapter may read a release's own files)."""
+    line, relative to ``root`` (no absolute or ``..`` entries), any file type (an adapter may read
+    a release's own files)."""
     folder = Path(split_dir).expanduser() if split_dir else root / "splits"
     lists = {}
     for split in ("train", "test"):
         path = folder / f"{split}.txt"
         if not path.is_file():
             raise ProtocolError(f"{path}: split list not found (one recording per line)")
-        lists[split] = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+        lists[split] = read_list(path, subsets=None, suffix=None, root=root)
     return validate_splits(SplitLists(lists), {}, str(folder))
 
 
@@ -116,8 +118,7 @@ def _with_reader(data: Mapping[str, Any], source: ResolvedSource, cache: Path) -
         )
     if config.offsets == "train":
         offsets = _train_offsets(data, source, adapter, config, cache)
-    reader = DeviceReader(adapter, config, offsets)
-    return ResolvedSource(source.root, source.lists, source.protocol, reader)
+    return replace(source, reader=DeviceReader(adapter, config, offsets))
 
 
 def gorp_source(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
@@ -141,34 +142,44 @@ def gorp_sim_source(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
         "skeleton": skeleton.fingerprint(), "version": SIM_VERSION,
     }  # fmt: skip
     root = cache / "raw" / f"gorp_sim-{stable_hash(key, 10)}"
-    simulated = _simulate_all(base, root, skeleton, config)
+    simulated, failures = _simulate_all(base, root, skeleton, config)
     splits = {s: [n for n in names if n in simulated] for s, names in base.lists.splits.items()}
     lists = validate_splits(SplitLists(splits), {}, str(root))
-    return _with_reader(data, ResolvedSource(root, lists, data.get("protocol", "gorp_sim")), cache)
+    protocol = data.get("protocol", "gorp_sim")
+    source = ResolvedSource(root, lists, protocol, failures=(*base.failures, *failures))
+    return _with_reader(data, source, cache)
 
 
 def _simulate_all(
     base: ResolvedSource, root: Path, skeleton: Skeleton, config: DeviceSimConfig
-) -> set[str]:
-    """Simulate the base's files not yet simulated from their current content; the names done.
+) -> tuple[set[str], list[dict[str, Any]]]:
+    """Simulate the base's files not yet simulated from their current content; the names done
+    and, per file skipped, a failure entry for ``report.json``.
 
     ``root/simulated.json`` maps each name to its base file's (size, mtime): a changed file is
-    simulated again, an unchanged set costs one ``stat`` per file.
+    simulated again, an unchanged set costs one ``stat`` per file. Every output stays under
+    ``root`` (:func:`mmar.utils.inside`), checked for all names before any is written.
     """
+    names = [n for names in base.lists.splits.values() for n in names]
+    try:
+        outs = {name: inside(root, name, f"data.base split entry of {base.root}") for name in names}
+    except ValueError as err:
+        raise ProtocolError(str(err)) from None
     record_path = root / "simulated.json"
     previous = json.loads(record_path.read_text()) if record_path.is_file() else {}
-    record = {}
-    for name in (n for names in base.lists.splits.values() for n in names):
-        source, out = base.root / name, root / name
+    record, failures = {}, []
+    for name, out in outs.items():
+        source = base.root / name
         try:
             stat = _stat(source)
             if previous.get(name) != stat or not out.is_file():
                 save_device_sequence(out, simulate(load_sequence(source), name, skeleton, config))
         except (OSError, SequenceError) as err:
             log.warning("gorp_sim skips %s: %s", source, err)
+            failures.append(source_failure(name, source, err, "gorp_sim"))
             continue
         record[name] = stat
     if record != previous:
         log.info("simulated devices on %d sequences of %s into %s", len(record), base.root, root)
         write_json(record_path, record)
-    return set(record)
+    return set(record), failures

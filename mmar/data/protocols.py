@@ -14,6 +14,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mmar.utils import relative_name
+
 AMASS_SUBSETS = (
     "ACCAD", "BMLmovi", "BioMotionLab_NTroje", "CMU", "EKUT", "Eyes_Japan_Dataset", "HumanEva", "KIT",
     "MPI_HDM05", "MPI_Limits", "MPI_mosh", "SFU", "TotalCapture", "Transitions_mocap",
@@ -88,25 +90,37 @@ class SplitLists:
         return {split: len(paths) for split, paths in self.splits.items()}
 
 
-def read_list(path: Path, subsets: tuple[str, ...] | None = AMASS_SUBSETS) -> list[str]:
-    """One split list: strip lines, skip blanks, check subset (unless None), suffix and duplicates."""
+def read_list(
+    path: Path,
+    subsets: tuple[str, ...] | None = AMASS_SUBSETS,
+    suffix: str | None = ".npz",
+    root: Path | None = None,
+) -> list[str]:
+    """One split list: strip lines, skip blanks, normalise each entry to a relative path under
+    the data root ``root`` (no absolute or ``..`` entries: :func:`mmar.utils.relative_name`),
+    check its subset (unless None), suffix (unless None) and duplicates; errors name the file and
+    line."""
     if not path.is_file():
         raise ProtocolError(f"{path}: split list not found. {WHERE_TO_GET}")
-    entries, seen = [], set()
+    entries, seen = [], {}
     for number, raw in enumerate(path.read_text().splitlines(), start=1):
         line = raw.strip()
         if not line:
             continue
-        if not line.endswith(".npz"):
-            raise ProtocolError(f"{path}:{number}: {line!r} is not an .npz path")
-        if subsets is not None and line.split("/", 1)[0] not in subsets:
+        try:
+            entry = relative_name(line, f"{path}:{number}", root)
+        except ValueError as err:
+            raise ProtocolError(str(err)) from None
+        if suffix is not None and not entry.endswith(suffix):
+            raise ProtocolError(f"{path}:{number}: {line!r} is not an {suffix} path")
+        if subsets is not None and entry.split("/", 1)[0] not in subsets:
             raise ProtocolError(
                 f"{path}:{number}: {line!r} is not under one of {', '.join(subsets)}"
             )
-        if line in seen:
-            raise ProtocolError(f"{path}:{number}: duplicate entry {line!r}")
-        seen.add(line)
-        entries.append(line)
+        if entry in seen:
+            raise ProtocolError(f"{path}:{number}: duplicate entry {line!r} (line {seen[entry]})")
+        seen[entry] = number
+        entries.append(entry)
     return entries
 
 

@@ -23,7 +23,7 @@ from mmar.data.protocols import (
     read_protocol,
     validate_splits,
 )
-from mmar.utils import atomic_write, stable_hash, write_json
+from mmar.utils import atomic_write, inside, stable_hash, write_json
 
 log = logging.getLogger(__name__)
 
@@ -31,12 +31,25 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ResolvedSource:
     """Files under ``root`` named by ``lists``; ``reader`` turns one into features (None: an AMASS
-    motion file; device sources give a :class:`mmar.data.calibration.DeviceReader`)."""
+    motion file; device sources give a :class:`mmar.data.calibration.DeviceReader`).
+
+    ``failures``: the files the source itself could not turn into listed ones (a BVH clip that
+    does not import, a sequence ``gorp_sim`` could not simulate), one entry per file shaped like
+    preparation's own (``ok``, ``name``, ``file``, ``error``, and the ``stage`` that failed), for
+    ``report.json``; they are in no split."""
 
     root: Path
     lists: SplitLists
     protocol: str
     reader: Any = None
+    failures: tuple[dict[str, Any], ...] = ()
+
+
+def source_failure(name: str, path: str | Path, err: Exception, stage: str) -> dict[str, Any]:
+    """One file a source skipped, as a ``report.json`` entry (a :class:`SequenceError`'s problem,
+    else the exception's type and message)."""
+    problem = err.problem if isinstance(err, SequenceError) else f"{type(err).__name__}: {err}"
+    return {"ok": False, "name": name, "file": str(path), "error": problem, "stage": stage}
 
 
 def data_dir(data: Mapping[str, Any], key: str, what: str) -> Path:
@@ -61,7 +74,10 @@ def _amass(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
 def folder_lists(root: Path, split_dir: str | Path | None = None) -> SplitLists:
     """``train.txt`` / ``test.txt`` of root-relative paths in ``split_dir`` (default ``<root>/splits``)."""
     folder = Path(split_dir).expanduser() if split_dir else root / "splits"
-    lists = {split: read_list(folder / f"{split}.txt", subsets=None) for split in ("train", "test")}
+    lists = {
+        split: read_list(folder / f"{split}.txt", subsets=None, root=root)
+        for split in ("train", "test")
+    }
     return validate_splits(SplitLists(lists), {}, str(folder))
 
 
@@ -93,7 +109,7 @@ def _cmu(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
 
     The import goes to ``raw/bvh-<hash>``, keyed on every file's name, size and mtime and on the
     import options, so an unchanged folder is imported once. A clip that cannot be imported is
-    logged with its file and reason and left out. ``<root>/splits`` records the lists returned;
+    logged with its file and reason, left out and returned in the source's ``failures``. ``<root>/splits`` records the lists returned;
     configs differing only in their split share a root, so the lists come from memory, not disk.
     """
     from mmar.data import bvh
@@ -113,7 +129,7 @@ def _cmu(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
     stats = [(p.relative_to(folder).as_posix(), *_stat(p)) for p in files]
     key = {"files": stats, "options": options, "version": bvh.IMPORT_VERSION}
     root = cache / "raw" / f"bvh-{stable_hash(key, 10)}"
-    clips = _import_clips(folder, files, root, options)
+    clips, failures = _import_clips(folder, files, root, options)
     splits = {
         split: [f"{BVH_SUBSET}/{name}_poses.npz" for name in sorted(clips) if name in chosen]
         for split, chosen in _split_clips(sorted(clips), data, folder).items()
@@ -123,7 +139,8 @@ def _cmu(data: Mapping[str, Any], cache: Path) -> ResolvedSource:
         if not path.is_file() or path.read_text() != text:
             with atomic_write(path) as tmp:
                 tmp.write_text(text)
-    return ResolvedSource(root, validate_splits(SplitLists(splits), {}, str(root)), "cmu")
+    lists = validate_splits(SplitLists(splits), {}, str(root))
+    return ResolvedSource(root, lists, "cmu", failures=tuple(failures))
 
 
 def _stat(path: Path) -> tuple[int, int]:
@@ -133,11 +150,13 @@ def _stat(path: Path) -> tuple[int, int]:
 
 def _import_clips(
     folder: Path, files: list[Path], root: Path, options: dict[str, Any]
-) -> dict[str, str]:
-    """Import the clips not yet imported; ``{clip name: BVH file}`` of those in ``root``.
+) -> tuple[dict[str, str], list[dict[str, Any]]]:
+    """Import the clips not yet imported; ``{clip name: BVH file}`` of those in ``root``, and a
+    :func:`source_failure` entry per file left out (for ``report.json``).
 
     ``root/import.json`` remembers the clips whose content could not be imported, so a re-run
-    neither imports nor parses anything; their failures are logged again on every run.
+    neither imports nor parses anything; their failures are logged and returned on every run.
+    Every output stays under ``root`` (:func:`mmar.utils.inside`).
     """
     from mmar.data import bvh
 
@@ -147,22 +166,25 @@ def _import_clips(
     clips: dict[str, str] = {}
     owner: dict[str, str] = {}
     failures: dict[str, str] = {}
+    reported: list[dict[str, Any]] = []
     for path in files:
         rel, name = path.relative_to(folder).as_posix(), path.stem
-        out = root / BVH_SUBSET / f"{name}_poses.npz"
         try:
             if name in owner:
                 raise SequenceError(path, f"clip name {name!r} taken by {owner[name]}: rename one")
             owner[name] = rel
             if rel in known:
                 raise SequenceError(path, known[rel])
+            out = inside(root, f"{BVH_SUBSET}/{name}_poses.npz", f"BVH clip {path}")
             if not out.is_file():
                 bvh.import_bvh(path, out, **options)
         except SequenceError as err:  # the file's content: the same on every run
             failures[rel] = err.problem
+            reported.append(source_failure(rel, path, err, "bvh import"))
             log.warning("skipped %s: %s", path, err.problem)
             continue
         except Exception as err:  # e.g. unreadable now: retried on the next run
+            reported.append(source_failure(rel, path, err, "bvh import"))
             log.warning("skipped %s: %s: %s", path, type(err).__name__, err)
             continue
         clips[name] = rel
@@ -170,7 +192,7 @@ def _import_clips(
     if record != previous:
         log.info("imported %d of %d BVH clips of %s into %s", len(clips), len(files), folder, root)
         write_json(record_path, record)
-    return clips
+    return clips, reported
 
 
 def _split_clips(names: list[str], data: Mapping[str, Any], folder: Path) -> dict[str, set[str]]:

@@ -4,11 +4,15 @@ Every stage's product (its cache entry's ``model.pt``) and every imported releas
 file: the network's dataclass config as plain values and its CPU state dict. :func:`load_model`
 rebuilds the frozen network (eval mode, no gradients) in one read: the kind names the classes, and
 the tokenizer's ``hierarchy`` field picks the temporal or the spatial one. Loading leaves the
-global random number generator as it was.
+global random number generator as it was. Every read is ``weights_only`` (:func:`read_weights`):
+a file that is empty, truncated, garbage or holds anything but tensors and plain values is a
+:class:`ModelFileError` naming it, never unpickled.
 """
 
 from __future__ import annotations
 
+import pickle
+import re
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
@@ -91,9 +95,33 @@ def build_model(payload: dict[str, Any], source: str = "model file") -> nn.Modul
     return model.eval().requires_grad_(False)
 
 
+def read_weights(path: str | Path) -> Any:
+    """What a file saved by ``torch.save`` holds, read ``weights_only`` onto the CPU (a model
+    file, a Lightning checkpoint); :class:`ModelFileError` naming the file if it cannot be."""
+    try:
+        size = Path(path).stat().st_size
+    except OSError as err:
+        raise ModelFileError(f"{path}: cannot be read ({err.strerror})") from None
+    if size == 0:
+        raise ModelFileError(f"{path}: empty file (0 bytes)")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # torch's message advises unpickling: it is not repeated
+        raise ModelFileError(
+            f"{path}: not readable as weights ({size} bytes): corrupt, or it holds objects other "
+            "than tensors and plain values, which are never unpickled"
+        ) from None
+    except Exception as err:  # the reader's own errors: truncated zip, EOF, bad records
+        first = re.split(r"(?<=\.)\s", str(err).strip(), maxsplit=1)[0]  # its first sentence
+        reason = f"{type(err).__name__}: {first}"[:200]
+        raise ModelFileError(
+            f"{path}: not readable as weights ({size} bytes, truncated or corrupt: {reason})"
+        ) from None
+
+
 def load_model(path: str | Path, kind: str | None = None) -> nn.Module:
     """The frozen network (eval mode, no gradients) of a model file; ``kind`` checks what it is."""
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    payload = read_weights(path)
     found = payload.get("kind") if isinstance(payload, dict) else type(payload).__name__
     if kind is not None and found != kind:
         raise ModelFileError(f"{path}: not a {kind} model file (kind {found!r})")

@@ -9,6 +9,7 @@ network named by ``product`` (written by :func:`mmar.models.checkpoint.save_mode
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
@@ -115,11 +116,27 @@ class Stage(L.LightningModule):
         """What the optimiser trains: the product's parameters (a stage may give groups)."""
         return list(self.export().parameters())
 
+    def _stepping_batches(self) -> float:
+        """Lightning's ``estimated_stepping_batches`` without its side effect: that property sets
+        up (and iterates) the training loader before a checkpoint's loader state is restored,
+        which would break an exact resume (mmar.data.resumable)."""
+        trainer = self.trainer
+        if getattr(trainer, "datamodule", None) is None:
+            return trainer.estimated_stepping_batches
+        batches = len(trainer.datamodule.train_dataloader())
+        limit = trainer.limit_train_batches
+        if isinstance(limit, int):
+            batches = min(batches, limit)
+        elif limit is not None:
+            batches = int(batches * limit)
+        steps = math.ceil(batches / trainer.accumulate_grad_batches) * (trainer.max_epochs or 0)
+        return min(steps, trainer.max_steps) if trainer.max_steps not in (-1, None) else steps
+
     def configure_optimizers(self):
         optimizer = instantiate(self.config["optim"], _convert_="all")(self.parameter_groups())
         schedule = instantiate(self.config["schedule"], _convert_="all")
         if getattr(schedule.func, "per_step", False):
-            total, epochs = self.trainer.estimated_stepping_batches, self.trainer.max_epochs
+            total, epochs = self._stepping_batches(), self.trainer.max_epochs
             if not (total < float("inf") and epochs and epochs > 0):
                 raise ValueError(
                     f"{self.name()}: the learning-rate schedule needs a Trainer with max_epochs "

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-CADENCE = ("log_every", "checkpoint_every_steps")
+CADENCE = ("log_every", "checkpoint_every_steps", "checkpoint_every_minutes")
 
 
 @dataclass
@@ -66,9 +66,10 @@ class Fit:
     val_sequences: int | None = None  # null: every validation sequence
     val_every: int = 1  # validate every n epochs
     log_every: int = 10  # log training metrics every n steps
-    checkpoint_every_steps: int | None = (
-        None  # null: checkpoint (for resuming) at every epoch's end
-    )
+    # Resuming: a checkpoint at every epoch's end, and within epochs every n steps and every n
+    # minutes of wall time (null: never); a killed stage resumes exactly (mmar.data.resumable).
+    checkpoint_every_steps: int | None = None
+    checkpoint_every_minutes: float | None = 10.0
 
 
 @dataclass

@@ -19,9 +19,8 @@ import sys
 from pathlib import Path
 
 from mmar.paths import REPO_ROOT, RESULTS_DIR
-from mmar.results import load_records
 from mmar.tables.build import one_line, plan
-from mmar.tables.inputs import read_bench, read_paper, records_frame
+from mmar.tables.inputs import read_bench, read_paper, read_records, records_frame
 from mmar.tables.render import write_tables
 from mmar.tables.specs import SPECS, method_name, setting_of
 
@@ -53,11 +52,13 @@ def cli(argv: list[str]) -> int:
     try:
         paper = read_paper(args.paper)
         benches = {b["method"]: b for b in map(read_bench, args.bench) if b is not None}
-        records = load_records(args.runs)
+        records, skipped = read_records(args.runs)
         frame = records_frame(records)
     except ValueError as err:
         print(f"mmar tables: {err}", file=sys.stderr)
         return 2
+    for warning in skipped:
+        print(f"mmar tables: warning: {warning}", file=sys.stderr)
     if frame.empty:
         print(f"mmar tables: no usable results records in {args.runs} ({len(records)} found); "
               "run `python train.py` or `mmar evaluate` first. Nothing written.")  # fmt: skip
@@ -71,8 +72,14 @@ def cli(argv: list[str]) -> int:
     summary = (f"From {len(records)} records in {_shown(args.runs)}: {len(frame) - len(failed)} ok in the "
                f"tables, {len(failed)} failed, {len(records) - len(frame)} skipped (reruns "
                f"replaced, other kinds, ground truth); paper numbers from {_shown(args.paper)}.")  # fmt: skip
+    if skipped:
+        summary += f" {len(skipped)} unusable files skipped (named by `mmar tables` on stderr)."
     tables = plan(frame, paper, benches)
-    index = write_tables(tables, args.out, summary, failed)
+    try:
+        index = write_tables(tables, args.out, summary, failed)
+    except ValueError as err:  # a table file that would land outside --out (a planted link)
+        print(f"mmar tables: {err}", file=sys.stderr)
+        return 2
     print(f"mmar tables: {summary}")
     for table in tables:
         ours = ", ".join(f"{m} (n={n})" for m, n in table.counts.items()) or "paper only"

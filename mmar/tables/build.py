@@ -9,6 +9,7 @@ import pandas as pd
 
 from mmar.data.protocols import PAPER_SETTINGS
 from mmar.tables.specs import COLUMNS, MAIN, REPRODUCES, SETTING_LABELS, SPECS, VARIANTS, Spec
+from mmar.utils import safe_stem
 
 
 @dataclass
@@ -24,7 +25,9 @@ class Table:
 
     @property
     def stem(self) -> str:
-        return f"{self.name}_{self.setting}{self.scope}"
+        """The file name (without suffix): ``<table>_<setting><scope>`` made safe (:func:`safe_stem`),
+        since the setting and scope come from the records' content."""
+        return safe_stem(f"{self.name}_{self.setting}{self.scope}")
 
 
 def _fmt(mean: float, std: float = math.nan) -> str:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from mmar.tables.build import one_line
 from mmar.tables.specs import BASELINES, COLUMNS, NOT_METHODS, model_label, setting_of
 
 
@@ -37,6 +38,10 @@ def describe(record: Mapping) -> dict | None:
         "method": method, "seed": "none" if seed is None else str(seed),
         "error": record.get("error", ""), **_experiment(record, config, data),
     }  # fmt: skip
+    texts = ("id", "status", "setting", "method", "seed", "experiment", "protocol", "key")
+    odd = [column for column in texts if not isinstance(row[column], str)]
+    if odd:
+        raise ValueError(f"{odd[0]} is {row[odd[0]]!r}, not a text")
     tracked = data.get("tracked_joints")  # a failed run's unresolved config may hold a string
     row["trackers"] = len(tracked) if isinstance(tracked, list) else 0
     if row["status"] != "ok":
@@ -72,6 +77,27 @@ def _experiment(record: Mapping, config: Mapping, data: Mapping) -> dict[str, st
     if not experiment:  # a baseline is the same at any experiment ("": it joins them all)
         experiment = "" if record["kind"] == "evaluate" and not key else "unnamed"
     return {"experiment": experiment, "protocol": protocol, "key": key or ""}
+
+
+def read_records(directory: str | Path) -> tuple[list[dict], list[str]]:
+    """The results records in ``directory`` (oldest id first; none if it does not exist) that
+    :func:`describe` can read, and one warning per file it cannot (not JSON, not a record, a field
+    missing or of the wrong type), naming the file: one bad file never blocks the tables."""
+    records, skipped = [], []
+    for path in sorted(Path(directory).glob("*.json")):
+        if path.name.startswith("."):  # an atomic write in progress
+            continue
+        try:
+            record = json.loads(path.read_text())
+            if not isinstance(record, dict) or "kind" not in record or "id" not in record:
+                raise ValueError("not a JSON object with 'id' and 'kind'")
+            describe(record)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # bad JSON too
+            why = err if isinstance(err, ValueError) else f"{type(err).__name__}: {err}"
+            skipped.append(f"{path}: skipped, not a usable results record ({one_line(why, 200)})")
+            continue
+        records.append(record)
+    return records, skipped
 
 
 def records_frame(records: list[Mapping]) -> pd.DataFrame:

@@ -9,7 +9,7 @@ import pandas as pd
 
 from mmar.tables.build import Table, one_line
 from mmar.tables.specs import COLUMNS
-from mmar.utils import atomic_write
+from mmar.utils import atomic_write, inside
 
 
 def _header(table: Table) -> list[str]:
@@ -57,8 +57,12 @@ def _write(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+MD_TEX = (".md", ".tex")
+
+
 def write_tables(tables: list[Table], out: Path, summary: str, failed: pd.DataFrame) -> Path:
-    """Every table as ``<table>_<setting>.md`` and ``.tex``, and the index ``README.md``."""
+    """Every table as ``<table>_<setting>.md`` and ``.tex``, and the index ``README.md``, all in
+    ``out`` (:attr:`Table.stem` is a safe file name; :func:`mmar.utils.inside` checks the rest)."""
     lines = [
         "# Tables",
         "",
@@ -67,9 +71,12 @@ def write_tables(tables: list[Table], out: Path, summary: str, failed: pd.DataFr
         "| table | setting | ours (seeds) | files |",
         "|---|---|---|---|",
     ]
+    names = {f"{t.stem}{x}": f"table {t.name!r} of {t.setting!r}" for t in tables for x in MD_TEX}
+    names["README.md"] = "the tables' index"
+    paths = {name: inside(out, name, what) for name, what in names.items()}  # before any write
     for table in tables:
-        _write(out / f"{table.stem}.md", to_markdown(table))
-        _write(out / f"{table.stem}.tex", to_latex(table))
+        _write(paths[f"{table.stem}.md"], to_markdown(table))
+        _write(paths[f"{table.stem}.tex"], to_latex(table))
         ours = ", ".join(f"{m}: {n}" for m, n in table.counts.items()) or "none"
         files = f"[md]({table.stem}.md), [tex]({table.stem}.tex)"
         lines.append(f"| {table.name} | {table.setting} | {ours} | {files} |")
@@ -77,5 +84,5 @@ def write_tables(tables: list[Table], out: Path, summary: str, failed: pd.DataFr
         lines += ["", "Failed runs:", ""]
         lines += [f"- {r.id} ({r.setting}, {r.method}, seed {r.seed}): {one_line(r.error)}"
                   for r in failed.itertuples()]  # fmt: skip
-    _write(out / "README.md", "\n".join(lines) + "\n")
-    return out / "README.md"
+    _write(paths["README.md"], "\n".join(lines) + "\n")
+    return paths["README.md"]

@@ -16,9 +16,9 @@ NAMES = {"train": [f"A/s{i}/take{i}_poses.npz" for i in range(5)], "test": ["A/t
 @pytest.fixture
 def folder(tmp_path):
     root = tmp_path / "raw"
-    for names in NAMES.values():
-        for i, name in enumerate(names):
-            write_motion(root / name, frames=40 + 7 * i, seed=i)
+    for split, names in NAMES.items():
+        for i, name in enumerate(names):  # distinct content: the same bytes in two splits leak
+            write_motion(root / name, frames=40 + 7 * i, seed=i + 100 * (split == "test"))
     (root / "splits").mkdir()
     for split, names in NAMES.items():
         (root / "splits" / f"{split}.txt").write_text("\n".join(names) + "\n")
@@ -135,5 +135,7 @@ def test_many_failures_are_counted_not_listed(folder, tmp_path, caplog):
     with caplog.at_level("WARNING", logger="mmar.data.prepare"):
         store = prepare(folder, tmp_path / "cache", workers=1, progress=False)
     lines = [r.getMessage() for r in caplog.records if r.name == "mmar.data.prepare"]
-    assert len(lines) == prep.SHOWN + 1 and "and 7 more skipped" in lines[-1]
+    skipped = [line for line in lines if "skipped" in line]
+    assert len(skipped) == prep.SHOWN + 1 and "and 7 more skipped" in skipped[-1]
+    assert "train split: kept 5 of its 17 listed sequences, 12 failed" in lines[-1]
     assert len(json.loads((store.path / "report.json").read_text())["failures"]) == 12

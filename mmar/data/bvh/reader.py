@@ -1,7 +1,10 @@
 """The BVH file format: :func:`read_bvh` parses HIERARCHY and MOTION into a :class:`Bvh`.
 
 Any channel order, any subset of position and rotation channels, CRLF or LF. Every defect raises
-:class:`BvhError` naming file and line.
+:class:`BvhError` naming file and line. Every number must be finite as float32 (the store's dtype:
+``1e300`` is not) and a rotation channel within :data:`MAX_ROTATION_DEG` (the degrees of
+:data:`mmar.data.amass.MAX_ANGLE_RAD`); positions are in the file's units here, so their bound in
+metres is :func:`mmar.data.bvh.retarget.retarget`'s.
 """
 
 from __future__ import annotations
@@ -14,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from mmar.data.amass import SequenceError
+from mmar.data.amass import MAX_ANGLE_RAD, STORE_DTYPE, SequenceError
 
 _CHANNELS = {(a + k).lower(): a + k for a in "XYZ" for k in ("position", "rotation")}
+MAX_ROTATION_DEG = float(np.degrees(MAX_ANGLE_RAD))  # ~57 296 deg: Euler angles may be unwrapped
 
 
 class BvhError(SequenceError):
@@ -83,6 +87,10 @@ class _Hierarchy:
         value = _number(token, kind)
         if value is None:
             raise self.error(f"{what}: {token!r} is not a number", line)
+        if not _storable(value):
+            raise self.error(
+                f"{what}: {token!r} is not finite as float32 (the store's dtype)", line
+            )
         return value
 
     def channel(self, joint: str) -> str:
@@ -146,6 +154,12 @@ def _number(text: str, kind: type = float) -> Any:
         return None
 
 
+def _storable(values: Any) -> np.ndarray | bool:
+    """Whether ``values`` are finite once converted to the store's dtype (elementwise)."""
+    with np.errstate(over="ignore"):
+        return np.isfinite(np.asarray(values, dtype=np.float64).astype(STORE_DTYPE))
+
+
 def _header(path: Path, lines: list[str], start: int, label: str, kind: type) -> tuple[int, Any]:
     """``(line index, value)`` of ``label`` ("Frames:") on the next non-blank line."""
     index = next((i for i in range(start, len(lines)) if lines[i].strip()), len(lines))
@@ -159,7 +173,9 @@ def _header(path: Path, lines: list[str], start: int, label: str, kind: type) ->
     return index, value
 
 
-def _motion(path: Path, lines: list[str], start: int, frames: int, channels: int) -> np.ndarray:
+def _motion(path: Path, lines: list[str], start: int, frames: int, names: list[str]) -> np.ndarray:
+    """The ``[frames, channels]`` motion values, each finite as float32, rotations bounded."""
+    channels = len(names)
     rows = [(i + 1, line.split()) for i, line in enumerate(lines[start:], start) if line.strip()]
     if len(rows) != frames:
         problem = f"{len(rows)} motion lines, but 'Frames: {frames}'"
@@ -180,6 +196,16 @@ def _motion(path: Path, lines: list[str], start: int, frames: int, channels: int
     if not np.isfinite(motion).all():
         line = rows[np.argwhere(~np.isfinite(motion))[0, 0]][0]
         raise BvhError(path, "NaN or Inf in the motion", line)
+    if not _storable(motion).all():
+        row, column = np.argwhere(~_storable(motion))[0]
+        problem = f"motion value {motion[row, column]:g} ({names[column]}) is Inf as float32"
+        raise BvhError(path, f"{problem} (the store's dtype)", rows[row][0])
+    rotation = np.array([name.endswith("rotation") for name in names])
+    beyond = rotation & (np.abs(motion) > MAX_ROTATION_DEG)
+    if beyond.any():
+        row, column = np.argwhere(beyond)[0]
+        problem = f"{names[column]} {motion[row, column]:g} deg beyond +-{MAX_ROTATION_DEG:.0f} deg"
+        raise BvhError(path, f"{problem} (MAX_ANGLE_RAD = {MAX_ANGLE_RAD:g} rad)", rows[row][0])
     return motion
 
 
@@ -204,7 +230,8 @@ def read_bvh(path: str | Path) -> Bvh:
         raise BvhError(path, f"'Frame Time: {frame_time}' must be positive", time_at + 1)
     if not any(tree.channels):
         raise BvhError(path, "the hierarchy declares no channels", motion_at + 1)
-    motion = _motion(path, lines, time_at + 1, frames, sum(map(len, tree.channels)))
+    names = [f"{tree.names[j]} {c}" for j, joint in enumerate(tree.channels) for c in joint]
+    motion = _motion(path, lines, time_at + 1, frames, names)
     offsets = np.asarray(tree.offsets, dtype=np.float64)
     names, parents, channels = tuple(tree.names), tuple(tree.parents), tuple(tree.channels)
     return Bvh(str(path), names, parents, offsets, channels, motion, frame_time)

@@ -18,8 +18,10 @@ so each SMPL bone points where its source bone points, in every frame (exactly w
 bone hangs rigidly from the mapped joint), and twists with the source joint. SMPL joints mapped to
 ``-`` keep their rest rotation relative to their parent. The BVH's Y-up world becomes AMASS's Z-up
 one (+90 deg about X, on root orientation and translation), units become metres, and ``trans``
-puts the SMPL pelvis on the source root (pelvis = ``J_0 + trans``). ``floor=True`` then shifts the
-clip vertically so that its lowest foot joint (ankles and toes, whole clip) is at z = 0.
+puts the SMPL pelvis on the source root (pelvis = ``J_0 + trans``), which must stay within
+:data:`mmar.data.amass.MAX_POSITION_M` (a wrong ``scale`` or a corrupt root fails here, naming the
+motion frame). ``floor=True`` then shifts the clip vertically so that its lowest foot joint
+(ankles and toes, whole clip) is at z = 0.
 
 A joint map file has one ``<bvh_joint> <smpl_joint>`` pair per line (``#`` starts a comment; ``-``
 as the BVH joint keeps that SMPL joint at rest); each of the 22 SMPL joints appears exactly once.
@@ -37,6 +39,7 @@ import torch
 
 from mmar.body.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
 from mmar.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, SMPL_MALE_REST_JOINTS, Skeleton
+from mmar.data.amass import ANGLE, POSITION, check_values
 from mmar.data.bvh.reader import Bvh, BvhError
 
 CMU_UNIT_M = 0.056444  # metres per unit of the CMU "MotionBuilder-friendly" BVH conversion
@@ -213,7 +216,15 @@ def retarget(
     parents = world[:, list(PARENTS[1:])]
     local = np.concatenate([world[:, :1], parents.swapaxes(-1, -2) @ world[:, 1:]], axis=1)
     trans = scale * positions[:, sources[0]] @ Y_UP_TO_Z_UP.T - _REST[0]
-    return rotmat_to_axis_angle(torch.from_numpy(local)).numpy(), trans
+    poses = rotmat_to_axis_angle(torch.from_numpy(local)).numpy()
+    # The message names the BVH's motion frame (the calibration frame is left out of the output).
+    frames = np.arange(len(bvh.motion))
+    if calibration is not None:
+        frames = np.delete(frames, calibration)
+    where = (BvhError, frames, "motion frame")
+    check_values(bvh.path, "the retargeted poses", poses, ANGLE, *where)
+    check_values(bvh.path, f"trans (m, at scale {scale:g} m per unit)", trans, POSITION, *where)
+    return poses, trans
 
 
 def floor_aligned(poses: np.ndarray, trans: np.ndarray) -> np.ndarray:
