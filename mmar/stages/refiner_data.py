@@ -76,8 +76,14 @@ class ClipDataset(Dataset):
         arrays["pred6d"] = self.generated.sequence(k)["pred6d"][clip]
         return _tensors(arrays)
 
+    before_draw = after_draw = None  # set by a ResumableLoader (mmar.data.resumable)
+
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        if self.before_draw is not None:
+            self.before_draw()
         clips = [self.clip(i) for i in indices]
+        if self.after_draw is not None:
+            self.after_draw()
         return {key: torch.stack([c[key] for c in clips]) for key in clips[0]}
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:

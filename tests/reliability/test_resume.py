@@ -52,9 +52,11 @@ print("RECORD " + json.dumps({"metrics": record["metrics"], "stages": record["st
 """
 
 
-def _job(tmp: Path, stage: str = "-", step: int = -1) -> subprocess.CompletedProcess:
+def _job(
+    tmp: Path, stage: str = "-", step: int = -1, overrides=OVERRIDES
+) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    command = [sys.executable, "-c", JOB, stage, str(step), *OVERRIDES, *job_overrides(tmp)]
+    command = [sys.executable, "-c", JOB, stage, str(step), *overrides, *job_overrides(tmp)]
     return subprocess.run(command, cwd=tmp, env=env, capture_output=True, text=True, timeout=600)
 
 
@@ -89,6 +91,23 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path, uninterrupte
     last_kill = dict(kills)  # the record says where its last resume started (also once cached)
     for stage, step in last_kill.items():
         assert 0 < resumed["stages"][stage]["resumed"]["step"] < step, resumed["stages"][stage]
+
+
+@pytest.mark.slow
+def test_the_refiner_resumes_exactly_too(tmp_path):
+    """The refiner trains on its own clips (mmar.stages.refiner_data), through the same loader."""
+    overrides = [o for o in OVERRIDES if not o.startswith("stages=")]
+    overrides += [
+        "refiner.fit.epochs=3",
+        "refiner.fit.batch_size=2",
+        "refiner.fit.checkpoint_every_steps=1",
+    ]
+    for folder in ("whole", "killed"):
+        (tmp_path / folder).mkdir()
+    whole = _record(_job(tmp_path / "whole", overrides=overrides))
+    assert _job(tmp_path / "killed", "refiner", 5, overrides).returncode == -signal.SIGKILL
+    resumed = _record(_job(tmp_path / "killed", overrides=overrides))
+    assert resumed["metrics"] == whole["metrics"] and resumed["stages"]["refiner"]["resumed"]
 
 
 def test_checkpoints_within_epochs_follow_the_fit_cadence(tmp_path):
