@@ -251,9 +251,8 @@ def test_different_experiments_and_protocols_never_share_a_row(tmp_path):
         assert (after / path.name).read_text() == path.read_text(), path.name
     added = {p.name for p in after.glob("*_*.md")} - {p.name for p in before.glob("*_*.md")}
     assert {"main_synthetic_smoke.md", "main_synthetic_quickstart-offline.md"} <= added
-    assert (
-        "| MotionMAR | ours, n=1 | 3.20 | 40.00" in (after / "main_synthetic_smoke.md").read_text()
-    )
+    row = f"| MotionMAR | ours, n=1 | {default['metrics']['mpjre']:.2f} | 40.00"  # its MPJRE, our MPJPE
+    assert row in (after / "main_synthetic_smoke.md").read_text()
     assert "experiment smoke; protocol online" in (after / "main_synthetic_smoke.md").read_text()
 
 
