@@ -33,40 +33,26 @@ class Loaded:
 
 def read_input(path: Path, model) -> Loaded:
     """The trackers ``model`` reads (and the ground-truth body, if any) of one input file."""
+    from mmar.data.amass import load_sequence
     from mmar.data.recording import load_recording, recording_from_body, tracker_names
+    from mmar.utils import read_npz
 
+    keys = set(read_npz(path)) if path.suffix == ".npz" else set()  # what the file holds, read once
+    body = None
     if path.suffix == ".bvh":
         from mmar.data.bvh import read_bvh, retarget
 
         bvh = read_bvh(path)
-        poses, trans = retarget(bvh)
-        body = (poses, trans, bvh.fps)
-    elif path.suffix == ".npz" and not _has_trackers(path):
-        from mmar.data.amass import load_sequence
-
+        body = (*retarget(bvh), bvh.fps)
+    elif {"poses", "trans"} <= keys:
         sequence = load_sequence(path)
         body = (sequence.poses, sequence.trans, sequence.source_fps)
-    else:
-        recording = load_recording(path)
-        return Loaded(recording, _body_of(path) if path.suffix == ".npz" else None)
+    if path.suffix == ".csv" or any(key.endswith("_position") for key in keys):
+        return Loaded(load_recording(path), body)  # a recording; a device file's body is its truth
+    if body is None:
+        raise SequenceError(path, "neither a tracker recording nor a body (poses, trans)")
     names = tracker_names(model.tracked_joints)
     return Loaded(recording_from_body(*body, model.skeleton, names), body)
-
-
-def _has_trackers(path: Path) -> bool:
-    from mmar.utils import read_npz
-
-    return any(key.endswith("_position") for key in read_npz(path))
-
-
-def _body_of(path: Path) -> tuple[np.ndarray, np.ndarray, float] | None:
-    from mmar.data.amass import load_sequence
-    from mmar.utils import read_npz
-
-    if not {"poses", "trans"} <= set(read_npz(path)):
-        return None
-    sequence = load_sequence(path)
-    return sequence.poses, sequence.trans, sequence.source_fps
 
 
 def ground_truth(body, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
