@@ -15,6 +15,7 @@ import sys
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
+from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
@@ -41,12 +42,19 @@ def main(cfg: DictConfig) -> float | None:
     STARTED.append(True)
     loggers = Loggers(cfg, output_dir(cfg))
     for stop in (signal.SIGTERM, signal.SIGINT):  # a scheduler's stop is handled as Ctrl-C
-        signal.signal(stop, _interrupt)
+        # unless a cluster launcher handles it (submitit: it requeues on its own signal)
+        if signal.getsignal(stop) in (signal.SIG_DFL, signal.default_int_handler):
+            signal.signal(stop, _interrupt)
+    if rank_zero_only.rank != 0:  # another process of a DDP job: rank 0 records and reports
+        run(cfg, loggers)
+        return None
     try:
         record = run(cfg, loggers)
     except (KeyboardInterrupt, SIGTERMException, SystemExit) as error:
-        # Lightning ends an interrupted fit with exit(1): that is an interruption too
-        if isinstance(error, SystemExit) and not STOPPED and error.code in (0, None):
+        # Lightning ends a fit our handler interrupted with exit(1): an interruption too. Any
+        # other exit goes on as it is: a cluster launcher requeueing the job (submitit, on its
+        # preemption signal: mmar.preemption) exits with its own code and the rerun records.
+        if isinstance(error, SystemExit) and not STOPPED:
             raise
         reason = f"stopped by {STOPPED.get('by', type(error).__name__)}"
         record = failure_record(cfg, KeyboardInterrupt(reason), status="interrupted")

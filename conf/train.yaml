@@ -33,3 +33,7 @@ paths:
 
 prepare:
   workers: 2
+
+# Lightning callbacks for every stage's fit, by name: {name: {_target_: ..., ...}} (they are
+# part of the stage's cache key: a callback may change what is trained).
+callbacks: {}

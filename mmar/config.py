@@ -10,6 +10,12 @@ from mmar.paths import CONF_DIR
 
 # `${len:${data.tracked_joints}}`: model sizes that follow the data (3 or 4 trackers).
 OmegaConf.register_new_resolver("len", lambda value: len(value), replace=True)
+# `${per256:1.0e-4,${generator.fit.batch_size}}`: a learning rate given per 256 windows of the
+# global batch, as the release scales MAN's (its `tblr`); the global batch is fit.batch_size
+# on any number of processes (docs/contributing.md, "GPUs and clusters" in the README).
+OmegaConf.register_new_resolver(
+    "per256", lambda lr, batch: float(lr) * int(batch) / 256, replace=True
+)
 register()  # the families' section dataclasses: conf/model/<family>.yaml builds on them
 
 

@@ -26,19 +26,20 @@ from torch import nn
 from mmar.data.datamodule import MotionDataModule
 from mmar.data.prepare import prepare
 from mmar.data.store import MotionStore, StoreError
+from mmar.distributed import Ranks, launch, launched_externally
 from mmar.families import Family, StageSpec, get_family
 from mmar.loggers import Loggers, StageHistory, cache_root
 from mmar.stage_cache import StageEntry, locked, stage_entry
 from mmar.stages.base import DatasetInfo
 from mmar.stages.config import CADENCE
-from mmar.training import fit_stage, make_trainer, stage_precision
+from mmar.training import fit_stage, make_trainer, resume_point, stage_precision
 from mmar.utils import stable_hash
 
 log = logging.getLogger(__name__)
 WEIGHTS = ("trained", "official")  # conf/weights
 # what a job's config holds besides its family's sections
 COMMON = {"seed", "progress", "family", "stages", "meta", "paths", "prepare", "data", "trainer",
-          "logger", "eval", "weights", "hydra"}  # fmt: skip
+          "logger", "eval", "weights", "hydra", "callbacks"}  # fmt: skip
 
 # What Lightning says about every fit that is expected here: the frozen upstream models are in eval
 # mode on purpose, the store is memory-mapped (loader workers are optional), tiny runs log rarely,
@@ -91,11 +92,10 @@ def stage_config(name: str, cfg: DictConfig) -> tuple[dict, dict, dict]:
     fit = section.pop("fit")
     schedule = {k: v for k, v in fit.items() if k not in CADENCE}
     precision = stage_precision(cfg.trainer, fit)
-    return (
-        section,
-        fit,
-        {"stage": section, "fit": schedule, "seed": cfg.seed, "precision": precision},
-    )
+    hashed = {"stage": section, "fit": schedule, "seed": cfg.seed, "precision": precision}
+    if cfg.get("callbacks"):  # a callback may change what is trained (early stopping, ...)
+        hashed["callbacks"] = OmegaConf.to_container(cfg.callbacks, resolve=True)
+    return section, fit, hashed
 
 
 def find_entry(
@@ -122,14 +122,36 @@ def datamodule(module, spec: StageSpec, store: MotionStore, cfg: DictConfig, fit
     )  # fmt: skip
 
 
+def stage_callbacks(cfg: DictConfig) -> list:
+    """The job's own Lightning callbacks (``callbacks:``, instantiated for every stage's fit)."""
+    from hydra.utils import instantiate
+
+    return [instantiate(spec) for spec in (cfg.get("callbacks") or {}).values()]
+
+
+def stage_module(name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs, entry):
+    """Stage ``name``'s LightningModule on its trained upstream networks."""
+    section = stage_config(name, cfg)[0]
+    upstream = {u: runs[u].entry.load() for u in spec.upstream}
+    extra = {"cache_dir": str(entry.path / "inputs")} if spec.feeds_itself else {}
+    stage_cls = get_class(section["_target_"])
+    return stage_cls(section, dataset_info(store, cfg.data), **upstream, **extra)
+
+
 def run_stage(
-    name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs: dict, loggers
-) -> StageRun:
-    """Train one stage unless its cache entry is already done; return the entry and what it cost."""
-    section, fit, _ = stage_config(name, cfg)
+    name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs: dict, loggers,
+    ranks: Ranks | None = None,
+) -> StageRun:  # fmt: skip
+    """Train one stage unless its cache entry is already done; return the entry and what it cost.
+
+    On several processes rank 0 decides and publishes it; the others follow (:mod:`mmar.distributed`)."""
+    ranks = ranks or Ranks()
+    fit = stage_config(name, cfg)[1]
     entry = find_entry(name, spec, cfg, store, {u: runs[u].entry for u in spec.upstream})
+    step = f"stage-{name}"
     with locked(entry):
         if entry.done:
+            ranks.publish(step, {"train": False, "key": entry.key, "path": str(entry.path)})
             log.info("stage %s: reusing %s", name, entry.path)
             info = entry.info
             loggers.stage_done(
@@ -138,26 +160,49 @@ def run_stage(
             )  # fmt: skip
             # a cached stage's record still says whether its training was resumed
             return StageRun(entry, True, 0.0, info.get("parameters", 0), info.get("resumed"))
+        resume, resumed = resume_point(entry)
+        ranks.publish(step, {
+            "train": True, "key": entry.key, "path": str(entry.path),
+            "resume": None if resume is None else str(resume),
+        })  # fmt: skip
         log.info("stage %s: training, %d epochs (%s)", name, fit["epochs"], entry.path)
         started = time.perf_counter()
         L.seed_everything(cfg.seed, workers=True)
-        upstream = {u: runs[u].entry.load() for u in spec.upstream}
-        extra = {"cache_dir": str(entry.path / "inputs")} if spec.feeds_itself else {}
-        stage_cls = get_class(section["_target_"])
-        module = stage_cls(section, dataset_info(store, cfg.data), **upstream, **extra)
+        module = stage_module(name, spec, cfg, store, runs, entry)
         stage_loggers = [*loggers(name), StageHistory(entry.history_file)]
-        trainer = make_trainer(entry, cfg.trainer, fit, stage_loggers, progress=cfg.progress)
-        resumed = fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer)
+        trainer = make_trainer(
+            entry, cfg.trainer, fit, stage_loggers, stage_callbacks(cfg), progress=cfg.progress
+        )
+        fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer, resume)
         seconds = time.perf_counter() - started
         log.info("stage %s: trained in %.0f s", name, seconds)
         parameters = trainable_parameters(module)
         info = {
             "parameters": parameters, "seconds": seconds, "epochs": fit["epochs"],
-            "resumed": resumed,
+            "resumed": resumed, "processes": ranks.world,
         }  # fmt: skip
         entry.save(module.export(), {**info, "wandb_run": loggers.run_reference()})
         loggers.stage_done(name, parameters, None)
+    ranks.publish(f"saved-{name}", {})
     return StageRun(entry, False, seconds, parameters, resumed)
+
+
+def follow_stage(
+    name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs: dict, ranks: Ranks
+) -> StageRun:
+    """A rank other than 0: train the stage with rank 0 if it trains it, writing nothing (no
+    loggers; Lightning saves checkpoints from rank 0 only), and wait until rank 0 saved it."""
+    decision = ranks.follow(f"stage-{name}")
+    entry = StageEntry(name, decision["key"], Path(decision["path"]))
+    if decision["train"]:
+        fit = stage_config(name, cfg)[1]
+        L.seed_everything(cfg.seed, workers=True)
+        module = stage_module(name, spec, cfg, store, runs, entry)
+        trainer = make_trainer(entry, cfg.trainer, fit, False, stage_callbacks(cfg), False)
+        resume = decision["resume"] and Path(decision["resume"])
+        fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer, resume or None)
+        ranks.follow(f"saved-{name}")
+    return StageRun(entry, not decision["train"], 0.0, 0)
 
 
 def trained_stages(cfg: DictConfig, store: MotionStore) -> dict[str, StageRun]:
@@ -242,34 +287,82 @@ def _check_config(cfg: DictConfig) -> Family:
     return family
 
 
-def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict:
+def start_ranks(cfg: DictConfig) -> Ranks:
+    """This job's processes (:func:`mmar.distributed.launch`): one unless the trainer asks for
+    more. Lightning's own launcher reruns the command line in each new process, which in a
+    local multirun would run the whole sweep in every one of them: refused."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    ranks = launch(cfg.trainer, cache_root(cfg))
+    if ranks.world > 1 and HydraConfig.initialized() and not launched_externally():
+        hydra = HydraConfig.get()
+        if hydra.mode == RunMode.MULTIRUN:
+            raise ConfigError(
+                f"{ranks.world} processes per job in a local multirun: run the jobs one at a "
+                "time, or submit them with hydra/launcher=slurm (one task per GPU)"
+            )
+    return ranks
+
+
+def follow_stages(cfg: DictConfig, family: Family, ranks: Ranks) -> None:
+    """A rank other than 0: the store rank 0 prepared, then each stage as rank 0 decides."""
+    if cfg.weights.source == "official":  # imported by rank 0: nothing to train
+        ranks.close()
+        return
+    prepared = ranks.follow("prepare")
+    if "error" in prepared:
+        raise ConfigError(prepared["error"])
+    store, runs = MotionStore.open(prepared["store"]), {}
+    for name in cfg.stages:
+        runs[name] = follow_stage(name, family.stages[name], cfg, store, runs, ranks)
+    ranks.close()
+
+
+def run(cfg: DictConfig, loggers: Loggers | None = None) -> dict | None:
     """Prepare, train every stage of ``cfg.stages`` (or reuse it), evaluate, write the record.
 
     Test metrics that are not all finite make the record ``failed`` (:func:`train_record`) and
-    raise :class:`mmar.results.RunFailed` carrying it, after it is written."""
-    from mmar.eval.evaluate import Evaluator
+    raise :class:`mmar.results.RunFailed` carrying it, after it is written. On several processes
+    (``trainer.devices``) the ranks other than 0 only train: they return None."""
     from mmar.loggers import output_dir
-    from mmar.results import RunFailed, train_record
 
     started = time.perf_counter()
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.seed"):
         logging.getLogger(name).setLevel(logging.WARNING)  # per-fit chatter; errors still show
-    loggers = loggers or Loggers(cfg, output_dir(cfg))
     family = check_config(cfg)
+    ranks = start_ranks(cfg)
+    if not ranks.main:  # another process of a DDP job: it trains with rank 0, nothing else
+        follow_stages(cfg, family, ranks)
+        return None
+    try:
+        return evaluated_run(cfg, family, ranks, loggers or Loggers(cfg, output_dir(cfg)), started)
+    except BaseException as error:
+        ranks.abort(error)
+        raise
+
+
+def evaluated_run(cfg: DictConfig, family: Family, ranks: Ranks, loggers, started: float) -> dict:
+    """:func:`run` on rank 0 (the only one on one process)."""
+    from mmar.eval.evaluate import Evaluator
+    from mmar.results import RunFailed, train_record
 
     timings = {}
     try:
         store = prepare(cfg.data, cache_root(cfg), cfg.prepare.workers, progress=cfg.progress)
     except StoreError as error:  # the data cannot be prepared at all: nothing to record
+        ranks.publish("prepare", {"error": str(error)})
         raise ConfigError(str(error)) from None
+    ranks.publish("prepare", {"store": str(store.path)})
     timings["prepare"] = time.perf_counter() - started
     runs: dict[str, StageRun] = {}
     if cfg.weights.source == "official":  # imported: nothing to train
         runs = trained_stages(cfg, store)
     for name in cfg.stages:
         if name not in runs:
-            runs[name] = run_stage(name, family.stages[name], cfg, store, runs, loggers)
+            runs[name] = run_stage(name, family.stages[name], cfg, store, runs, loggers, ranks)
         timings[name] = runs[name].seconds
+    ranks.close()
 
     predictor, refiner = evaluated_models(cfg, runs)
     e = cfg.eval

@@ -10,6 +10,7 @@ import logging
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from datetime import timedelta
+from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -21,6 +22,8 @@ from lightning.pytorch.callbacks import (
     TQDMProgressBar,
 )
 
+from mmar.data.resumable import rng_state
+from mmar.preemption import Preemption
 from mmar.stage_cache import StageEntry, resume_checkpoint
 
 log = logging.getLogger(__name__)
@@ -122,11 +125,15 @@ def make_trainer(
         # the learning rate beside the losses, wherever they are logged
         callbacks=[
             *checkpoints,
+            Preemption(entry),
             *([LearningRateMonitor("step")] if loggers else []),
             *([StageProgressBar(entry.name)] if progress else []),
             *callbacks,
         ],
         default_root_dir=entry.path,
+        num_nodes=int(trainer.get("num_nodes", 1)),
+        # the DataModule shares the data out itself (mmar.data.datamodule, MotionDataModule.ranks)
+        use_distributed_sampler=False,
         enable_progress_bar=progress,
         enable_model_summary=False,
         num_sanity_val_steps=0,
@@ -135,32 +142,36 @@ def make_trainer(
     )
 
 
+def resume_point(entry: StageEntry) -> tuple[Path | None, dict | None]:
+    """The checkpoint an interrupted training of ``entry`` resumes from (None: a fresh start;
+    a damaged one is moved aside with a warning and the next newest tried) and where it is
+    (checkpoint file, epoch, global step), read once."""
+    resume = resume_checkpoint(entry)
+    if resume is None:
+        return None, None
+    saved = torch.load(resume, map_location="cpu", weights_only=True, mmap=True)
+    where = {
+        "checkpoint": resume.resolve().name, "epoch": int(saved.get("epoch", 0)),
+        "step": int(saved.get("global_step", 0)),
+    }  # fmt: skip
+    return resume, where
+
+
 def fit_stage(
     module: L.LightningModule,
     datamodule: L.LightningDataModule,
     entry: StageEntry,
     trainer: L.Trainer,
-) -> dict | None:
-    """Fit, resuming from the entry's last checkpoint if an earlier run was interrupted (and the
-    checkpoint reads back: a damaged one is moved aside with a warning, and training starts over).
-
-    Returns where it resumed (checkpoint file, epoch, global step), or None for a fresh start.
-    """
-    resume = resume_checkpoint(entry)
-    resumed = None
+    resume: Path | None = None,
+) -> None:
+    """Fit, resuming from ``resume`` (:func:`resume_point`) if an earlier run was interrupted."""
     if resume is not None:
-        saved = torch.load(resume, map_location="cpu", weights_only=True, mmap=True)
-        resumed = {
-            "checkpoint": resume.resolve().name, "epoch": int(saved.get("epoch", 0)),
-            "step": int(saved.get("global_step", 0)),
-        }  # fmt: skip
-        log.info(
-            "stage %s: resuming from %s (epoch %d, step %d)",
-            entry.name, resumed["checkpoint"], resumed["epoch"] + 1, resumed["step"],
-        )  # fmt: skip
+        log.info("stage %s: resuming from %s", entry.name, resume.resolve().name)
+    # Lightning's DDP re-seeds every process as it sets up (reset_seed); the fit must go on
+    # from the random streams as they are now, as it does on one process (Stage.setup).
+    module.streams_at_fit = rng_state()
     trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
     if trainer.interrupted:
         raise KeyboardInterrupt(
             f"stage {entry.name} interrupted; rerun to resume from its checkpoint"
         )
-    return resumed

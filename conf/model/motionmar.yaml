@@ -9,3 +9,9 @@ defaults:
   - optional /model/motionmar@_global_: ${experiment}
 meta:
   model: motionmar
+generator:
+  optim:
+    # The release's MAN learning rate: 1e-4 per 256 windows of the global batch (2e-4 at 512).
+    # fit.batch_size is the global batch whatever the number of processes, so the same config
+    # trains with the same learning rate on 1 or 8 GPUs; a smaller batch scales it down.
+    lr: ${per256:1.0e-4,${generator.fit.batch_size}}

@@ -17,10 +17,13 @@ from collections.abc import Callable
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from mmar.data.resumable import ResumableLoader
 from mmar.data.store import MotionStore, StoreError, StoreSplit
+from mmar.distributed import Ranks, rank_share
+
+RANK_WEIGHT = "rank_weight"  # a DDP batch's loss weight (mmar.distributed.rank_share)
 
 
 def _as_batch(batch):
@@ -52,6 +55,7 @@ class WindowDataset(Dataset):
         self.split, self.window, self.per_sequence = split, window, windows_per_sequence
         self.before_draw: Callable[[], None] | None = None  # set by a ResumableLoader
         self.after_draw: Callable[[], None] | None = None
+        self.ranks: Ranks | None = None  # under DDP: this rank keeps its share of each batch
         self.sequences = sequences[lengths >= window]
         if len(self.sequences) == 0:
             raise StoreError(f"{split.path}: no training sequence has {window} frames")
@@ -70,13 +74,18 @@ class WindowDataset(Dataset):
         starts = starts + (torch.rand(len(seq)).numpy() * room).astype(np.int64)
         if self.after_draw is not None:
             self.after_draw()
+        # Under DDP every rank draws the whole global batch (so every rank's random stream stays
+        # the one process's) and reads only its share of it.
+        share, weight = rank_share(len(seq), self.ranks) if self.ranks else (slice(None), None)
+        seq, starts = seq[share], starts[share]
         frames = (starts[:, None] + np.arange(self.window)).reshape(-1)
-        return {
+        batch = {
             key: torch.from_numpy(np.ascontiguousarray(arr[frames])).reshape(
                 len(seq), self.window, *arr.shape[1:]
             )
             for key, arr in self.split.fields.items()
         }
+        return batch if weight is None else {**batch, RANK_WEIGHT: torch.tensor(weight)}
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         return {k: v[0] for k, v in self.__getitems__([index]).items()}
@@ -128,10 +137,23 @@ class MotionDataModule(L.LightningDataModule):
     def tracked_joints(self) -> tuple[int, ...]:
         return self.store.tracked_joints
 
+    def ranks(self) -> Ranks | None:
+        """The Trainer's processes when there are several (the loaders share the data out)."""
+        trainer = self.trainer
+        if trainer is None or trainer.world_size == 1:
+            return None
+        return Ranks(trainer.global_rank, trainer.world_size)
+
     def _loader(self, dataset: Dataset, shuffle: bool, batch_size: int | None) -> DataLoader:
+        # Under DDP each rank scores its own sequences (a sequence the sampler repeats to even
+        # the ranks out counts once: mmar.eval.metrics).
+        ranks = self.ranks()
+        sampler = None if ranks is None else DistributedSampler(dataset, ranks.world, ranks.rank,
+                                                                shuffle=False)  # fmt: skip
         return DataLoader(
             dataset, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers,
             pin_memory=self.pin_memory, collate_fn=_as_batch, persistent_workers=self.num_workers > 0,
+            sampler=sampler,
         )  # fmt: skip
 
     def train_dataset(self) -> WindowDataset:
@@ -139,9 +161,13 @@ class MotionDataModule(L.LightningDataModule):
         return WindowDataset(split, self.train_sequences, self.window, self.windows_per_sequence)
 
     def train_dataloader(self) -> DataLoader:
-        # shuffled exactly as DataLoader(shuffle=True), and resumable at any step
+        # Shuffled exactly as DataLoader(shuffle=True), and resumable at any step. batch_size is
+        # the global batch, as the release's: under DDP every rank walks the same batches and
+        # keeps its share of each (mmar.distributed.rank_share), so the steps are one process's.
+        dataset = self.train_dataset()
+        dataset.ranks = self.ranks()
         self._train_loader = ResumableLoader(
-            self.train_dataset(), self.batch_size, self._take_resume, num_workers=self.num_workers,
+            dataset, self.batch_size, self._take_resume, num_workers=self.num_workers,
             pin_memory=self.pin_memory, collate_fn=_as_batch, persistent_workers=self.num_workers > 0,
         )  # fmt: skip
         return self._train_loader

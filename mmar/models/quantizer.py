@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mmar.distributed import rows_of_all_ranks, sum_over_ranks
+
 DISTANCES = ("cosine", "l2")
 RESAMPLE_MODES = ("linear", "nearest", "area")
 DECODE_MODES = ("argmax", "sample", "soft")
@@ -257,13 +259,18 @@ class MultiScaleQuantizer(nn.Module):
     def _track(self, indices: list[Tensor], targets: list[Tensor]) -> dict[str, Tensor]:
         size = self.config.codebook_size
         counts = torch.stack([torch.bincount(i.flatten(), minlength=size) for i in indices])
-        freq = counts.float() / counts.sum(-1, keepdim=True)
         stats = {}
+        if self.training:
+            # Under DDP the statistics and the restart pool are the global batch's (every rank
+            # holds a consecutive share of it), so the codebook is one process's on every rank.
+            counts = sum_over_ranks(counts)
+        freq = counts.float() / counts.sum(-1, keepdim=True)
         if self.training:
             self.usage_ema.lerp_(freq, 1 - self.config.usage_decay)
             self.unused_steps.add_(1).masked_fill_(counts.sum(0) > 0, 0)
             if self.config.restart_after:
-                pool = torch.cat([t.reshape(-1, self.config.code_dim) for t in targets])
+                pool = [t.reshape(len(t), -1, self.config.code_dim) for t in targets]
+                pool = torch.cat([rows_of_all_ranks(t).flatten(0, 1) for t in pool])
                 stats["restarted"] = self._restart_dead(pool)
         # As VAR counts a code "in use": its EMA share is at least 1% of a uniform share.
         ema = self.usage_ema

@@ -21,6 +21,8 @@ from torch import Tensor, nn
 from torchmetrics import MetricCollection
 
 from mmar.body import Skeleton
+from mmar.data.datamodule import RANK_WEIGHT
+from mmar.data.resumable import set_rng_state
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
 from mmar.stages.config import section
@@ -110,7 +112,23 @@ class Stage(L.LightningModule):
         for name in self.frozen:
             checkpoint["state_dict"].update(getattr(self, name).state_dict(prefix=f"{name}."))
 
+    def setup(self, stage: str) -> None:
+        # the random streams as mmar.training.fit_stage found them, whatever the strategy's
+        # setup drew or re-seeded since (under DDP: one process's streams on every rank)
+        streams = getattr(self, "streams_at_fit", None)
+        if stage == "fit" and streams is not None:
+            set_rng_state(streams)
+
     # --- optimisation --------------------------------------------------------------------------
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        # a DDP rank's share of the global batch weighs its loss (mmar.distributed.rank_share)
+        weight = batch.pop(RANK_WEIGHT, None) if isinstance(batch, dict) else None
+        self._loss_weight = None if weight is None else float(weight)
+
+    def backward(self, loss: Tensor, *args: Any, **kwargs: Any) -> None:
+        weight = getattr(self, "_loss_weight", None)
+        super().backward(loss if weight is None else loss * weight, *args, **kwargs)
 
     def parameter_groups(self) -> Sequence[Any]:
         """What the optimiser trains: the product's parameters (a stage may give groups)."""
@@ -172,9 +190,13 @@ class Stage(L.LightningModule):
             metrics.reset()
 
     def log_terms(self, split: str, total: Tensor, terms: Mapping[str, Tensor], size: int) -> None:
-        """``<split>/loss`` (on the progress bar) and each term as ``<split>/loss/<term>``."""
-        self.log(f"{split}/loss", total, batch_size=size, prog_bar=True)
-        self.log_dict({f"{split}/loss/{k}": v for k, v in terms.items()}, batch_size=size)
+        """``<split>/loss`` (on the progress bar) and each term as ``<split>/loss/<term>``;
+        under DDP validation's are the mean of the ranks' (training's are rank 0's)."""
+        sync = split != "train"
+        self.log(f"{split}/loss", total, batch_size=size, prog_bar=True, sync_dist=sync)
+        self.log_dict(
+            {f"{split}/loss/{k}": v for k, v in terms.items()}, batch_size=size, sync_dist=sync
+        )
 
     # --- the stage's product -------------------------------------------------------------------
 

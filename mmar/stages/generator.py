@@ -146,8 +146,11 @@ class GeneratorStage(Stage):
         return loss, terms
 
     def _log_terms(self, split: str, loss: Tensor, terms: dict[str, Tensor], size: int) -> None:
-        self.log(f"{split}/loss", loss, batch_size=size, prog_bar=True)
-        self.log_dict({f"{split}/{k}": v for k, v in terms.items()}, batch_size=size)
+        sync = split != "train"  # under DDP: validation's are the mean of the ranks'
+        self.log(f"{split}/loss", loss, batch_size=size, prog_bar=True, sync_dist=sync)
+        self.log_dict(
+            {f"{split}/{k}": v for k, v in terms.items()}, batch_size=size, sync_dist=sync
+        )
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         loss, terms = self.loss_terms(batch)

@@ -14,8 +14,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mmar.data.datamodule import MotionDataModule, SequenceDataset
+from mmar.data.datamodule import RANK_WEIGHT, MotionDataModule, SequenceDataset
 from mmar.data.store import MotionStore, StoreError, StoreSplit
+from mmar.distributed import Ranks, rank_share
 from mmar.stages.predicted_inputs import PredictedInputs
 
 TRAIN_FIELDS = ("targets", "trackers", "positions")  # what the losses read
@@ -61,15 +62,18 @@ class ClipDataset(Dataset):
     def __len__(self) -> int:
         return len(self.kept)
 
-    def clip(self, index: int) -> dict[str, torch.Tensor]:
+    def start(self, index: int) -> int:
+        """A random first frame for the clip of ``index`` (frames ``window-1 .. length-1`` are the
+        unpadded windows' predictions). torch's generator is seeded per worker and epoch by
+        Lightning's seed_everything(workers=True). The release's start never takes its last
+        possible value, length - clip_frames."""
+        length = int(self.lengths[self.kept[index]])
+        return self.window - 1 + int(torch.randint(max(length - self.clip_frames, 1), ()))
+
+    def clip(self, index: int, first: int | None = None) -> dict[str, torch.Tensor]:
         k = int(self.kept[index])
-        length = int(self.lengths[k])
-        frames = min(length, self.clip_frames) - self.window + 1
-        # frames window-1 .. length-1 are the unpadded windows' predictions; torch's generator
-        # is seeded per worker and epoch by Lightning's seed_everything(workers=True). The
-        # release's start never takes its last possible value, length - clip_frames.
-        starts = max(length - self.clip_frames, 1)
-        first = self.window - 1 + int(torch.randint(starts, ()))
+        first = self.start(index) if first is None else first
+        frames = min(int(self.lengths[k]), self.clip_frames) - self.window + 1
         clip = slice(first, first + frames)
         sequence = self.split.sequence(int(self.sequences[k]))
         arrays = {key: sequence[key][clip] for key in TRAIN_FIELDS}
@@ -77,14 +81,19 @@ class ClipDataset(Dataset):
         return _tensors(arrays)
 
     before_draw = after_draw = None  # set by a ResumableLoader (mmar.data.resumable)
+    ranks: Ranks | None = None  # under DDP: this rank keeps its share of each batch
 
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         if self.before_draw is not None:
             self.before_draw()
-        clips = [self.clip(i) for i in indices]
+        starts = [self.start(i) for i in indices]  # the whole global batch's, as on one process
         if self.after_draw is not None:
             self.after_draw()
-        return {key: torch.stack([c[key] for c in clips]) for key in clips[0]}
+        share, weight = rank_share(len(indices), self.ranks) if self.ranks else (slice(None), None)
+        pairs = list(zip(indices, starts, strict=True))[share]
+        clips = [self.clip(i, first) for i, first in pairs]
+        batch = {key: torch.stack([c[key] for c in clips]) for key in clips[0]}
+        return batch if weight is None else {**batch, RANK_WEIGHT: torch.tensor(weight)}
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         return self.clip(index)
