@@ -22,6 +22,7 @@ from lightning.pytorch.callbacks import (
     TQDMProgressBar,
 )
 
+from mmar.autoprecision import resolve as resolve_precision
 from mmar.data.resumable import rng_state
 from mmar.preemption import Preemption
 from mmar.stage_cache import StageEntry, resume_checkpoint
@@ -34,8 +35,11 @@ torch.serialization.add_safe_globals([Counter])
 
 def stage_precision(trainer: Mapping[str, Any], fit: Mapping[str, Any]) -> str:
     """The stage's own ``fit.precision`` where it sets one (the release trains its VQ-VAE in
-    float32 under any trainer), else the trainer's."""
-    return str(fit.get("precision") or trainer.get("precision", "32-true"))
+    float32 under any trainer), else the trainer's; ``auto``: the faster of float32 and bf16
+    mixed precision on this machine (:mod:`mmar.autoprecision`), so the stage's cache key names
+    what it trained in."""
+    precision = str(fit.get("precision") or trainer.get("precision", "32-true"))
+    return resolve_precision(precision, str(trainer.get("accelerator", "cpu")))
 
 
 class StageProgressBar(TQDMProgressBar):
