@@ -29,6 +29,7 @@ from mmar.data.store import MotionStore, StoreError
 from mmar.distributed import Ranks, launch, launched_externally
 from mmar.families import Family, StageSpec, get_family
 from mmar.loggers import Loggers, StageHistory, cache_root
+from mmar.models.precision import CHOICES as PRECISIONS
 from mmar.stage_cache import StageEntry, locked, stage_entry
 from mmar.stages.base import DatasetInfo
 from mmar.stages.config import CADENCE
@@ -280,6 +281,12 @@ def _check_config(cfg: DictConfig) -> Family:
             f"the config has sections {foreign}, which are not {family.name}'s (its stages: "
             f"{list(family.stages)}): an override or group (recipe, ablation) of another family"
         )
+    from mmar.eval.sampling import check_samples
+
+    check_samples(cfg.eval.get("samples", 1))  # before any training, not after it
+    inference = cfg.eval.get("inference", "exact")
+    if inference not in ("exact", *PRECISIONS):
+        raise ValueError(f"eval.inference must be exact or one of {PRECISIONS}, got {inference!r}")
     if cfg.weights.source not in WEIGHTS:
         raise ValueError(f"weights.source must be one of {WEIGHTS}, got {cfg.weights.source!r}")
     if cfg.weights.source == "official" and cfg.family != "motionmar":
@@ -366,16 +373,27 @@ def evaluated_run(cfg: DictConfig, family: Family, ranks: Ranks, loggers, starte
 
     predictor, refiner = evaluated_models(cfg, runs)
     e = cfg.eval
+    from mmar.eval.sampling import check_samples
+
+    draws = check_samples(e.samples)  # N draws beside the published evaluation (checked above)
     evaluator = Evaluator(
         predictor, refiner, protocol=e.protocol, window=cfg.data.window,
         batch_windows=e.batch_windows, fps=cfg.data.fps, gt_rotations=e.gt_rotations,
     )  # fmt: skip
     result = evaluator.evaluate(store.split("test"), e.max_sequences, progress=cfg.progress)
     timings["evaluate"] = result.seconds
+    multimodality = None
+    if draws:  # N reconstructions of each test sequence, beside the published evaluation
+        test = store.split("test")
+        multimodality = family.multimodality(
+            predictor, evaluator, test, cfg, e.max_sequences, cfg.progress
+        )
+        timings["multimodality"] = multimodality["seconds"]
     timings["total"] = time.perf_counter() - started
     record = train_record(
-        cfg, family, store, data_fingerprint(store, cfg.data), runs, result, timings
-    )
+        cfg, family, store, data_fingerprint(store, cfg.data), runs, result, timings,
+        multimodality,
+    )  # fmt: skip
     if record["status"] != "ok":  # non-finite test metrics: recorded as failed, the job fails
         loggers.final(record)
         raise RunFailed(record)

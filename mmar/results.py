@@ -131,7 +131,18 @@ def comparability_key(config: Mapping[str, Any], data_fingerprint: str | None = 
         sections[name] = section
     if isinstance(sections.get("meta"), Mapping):
         sections["meta"] = {k: v for k, v in sections["meta"].items() if k != "sweep"}
+    if isinstance(sections.get("eval"), Mapping):
+        sections["eval"] = comparable_eval(sections["eval"])
     return stable_hash({"config": sections, "data": data_fingerprint})
+
+
+def comparable_eval(section: Mapping[str, Any]) -> dict:
+    """``eval:`` as it bears on comparability. Without draws (``samples`` 1, the default) the
+    draw settings change nothing, so they are left out: a record keeps the key it had before
+    they existed. With draws they make an experiment of their own (docs/multimodality.md)."""
+    if (section.get("samples") or 1) > 1:
+        return dict(section)
+    return {k: v for k, v in section.items() if k not in ("samples", "sampling")}
 
 
 SHOWN_SEQUENCES = 5  # named in a failed run's error; all are in its ``nonfinite``
@@ -185,9 +196,11 @@ def _nonfinite_error(found: Mapping[str, Any]) -> str:
 
 
 def train_record(
-    cfg, family, store, fingerprint: str, runs: Mapping, result, timings: dict
-) -> dict:
-    """The record of a finished ``python train.py`` job (written, its ``path`` set)."""
+    cfg, family, store, fingerprint: str, runs: Mapping, result, timings: dict,
+    multimodality: Mapping | None = None,
+) -> dict:  # fmt: skip
+    """The record of a finished ``python train.py`` job (written, its ``path`` set), with the
+    draws of ``eval.samples >= 2`` (:func:`mmar.eval.sampling.multimodality`) if given."""
     from omegaconf import OmegaConf
 
     from mmar.loggers import run_label
@@ -215,6 +228,8 @@ def train_record(
                                "seconds_per_1000_frames": 1000 * result.seconds / max(result.frames, 1)},
         config=OmegaConf.to_container(cfg, resolve=True),
     )  # fmt: skip
+    if multimodality is not None:
+        record["multimodality"] = dict(multimodality)
     record["comparable"] = comparability_key(record["config"], fingerprint)
     found = nonfinite_values(result.metrics, result.per_sequence)
     if found is not None:  # no usable model: recorded as failed, saying where the values broke

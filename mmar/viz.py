@@ -14,7 +14,11 @@ shadow (z = 0), to judge foot contact.
 ``mmar visualize --compare PRED GT`` (:func:`compare`) draws a prediction against its ground truth
 on common frame times (:func:`align`): a PNG of ground truth, prediction and both overlaid at evenly
 spaced frames above the per-frame MPJPE (:func:`comparison_strip`, which training runs also log),
-or a GIF/MP4 of ground truth beside the prediction overlaid on it.
+or a GIF/MP4 of ground truth beside the prediction overlaid on it. Given several predictions of
+one sequence (``--compare S1 S2 ... GT``: the N draws ``mmar evaluate --samples N --save-samples``
+writes), it overlays them on the grey ground truth, each sample's lower body in a colour of its
+own, above each sample's lower-body error and the samples' spread (APD) over time
+(:func:`samples_strip`).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from mmar.body.rotations import axis_angle_to_rotmat
-from mmar.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, Skeleton
+from mmar.body.skeleton import GROUPS, JOINT_INDEX, JOINT_NAMES, PARENTS, Skeleton
 from mmar.data.amass import SequenceError, load_sequence
 from mmar.data.body_model import skeleton_from_model_file
 from mmar.utils import atomic_write
@@ -41,6 +45,8 @@ BONES = tuple((PARENTS[j], j) for j in range(1, len(PARENTS)))
 _SIDE_COLOURS = {"left": "tab:blue", "right": "tab:red"}
 BONE_COLOURS = tuple(_SIDE_COLOURS.get(JOINT_NAMES[j].split("_")[0], "0.2") for _, j in BONES)
 GREY = ("0.7",) * len(BONES)  # ground truth behind a prediction drawn over it
+_LOWER = tuple(j in GROUPS["lower"] for _, j in BONES)  # a bone ending in a lower-body joint
+SAMPLE_COLOURS = tuple(colormaps["tab10"].colors)  # sample s: lower body in colour s (mod 10)
 ANIMATION_FPS = 20.0  # GIF/MP4 frame rate by default: smooth enough, and small files
 HALF_WIDTH = 0.8  # metres shown around the pelvis in the close-up views
 _LEFT, _RIGHT = JOINT_INDEX["left_hip"], JOINT_INDEX["right_hip"]
@@ -253,6 +259,71 @@ def comparison_strip(
     return out
 
 
+def sample_bones(s: int) -> tuple:
+    """Bone colours of sample ``s``: its lower body in its own colour, the rest dark grey."""
+    return tuple(SAMPLE_COLOURS[s % len(SAMPLE_COLOURS)] if low else "0.35" for low in _LOWER)
+
+
+def _sample_layers(truth: np.ndarray, samples: np.ndarray) -> list[_Layer]:
+    """The grey ground truth under every sample, none with a shadow (they would pile up)."""
+    drawn = [_Layer(x, sample_bones(s), False) for s, x in enumerate(samples)]
+    return [_Layer(truth, GREY, False), *drawn]
+
+
+def lower_apd_cm(samples: np.ndarray) -> np.ndarray:
+    """Per-frame APD of the lower body ``[N]`` (cm) of samples ``[S, N, 22, 3]``, as the
+    evaluation's ``apd_lower`` scores it before its mean over frames."""
+    lower = samples[:, :, list(GROUPS["lower"])]
+    pairs = [(i, j) for i in range(len(samples)) for j in range(i + 1, len(samples))]
+    distances = [np.linalg.norm(lower[i] - lower[j], axis=-1).mean(axis=-1) for i, j in pairs]
+    return np.mean(distances, axis=0) * 100.0
+
+
+def samples_strip(
+    truth: np.ndarray, samples: np.ndarray, fps: float, out: Path, title: str, frames: int = 6
+) -> Path:
+    """N samples ``[S, N, 22, 3]`` of one sequence over its grey ground truth ``[N, 22, 3]`` at
+    evenly spaced frames, each sample's lower body in its colour; below, each sample's lower-body
+    error (its colour) and the samples' lower-body APD (black) over time. Writes a PNG."""
+    if samples.ndim != 4 or len(samples) < 2 or samples.shape[1:] != truth.shape:
+        raise ValueError(
+            f"samples {samples.shape} must be at least 2 bodies of the ground truth's shape "
+            f"{truth.shape}"
+        )
+    picked = _pick(len(truth), frames)
+    layers = _sample_layers(truth, samples)
+    azim, top = _view_azimuth(truth), _height([("", layers)])
+    apd = lower_apd_cm(samples)
+    fig = Figure(figsize=(max(2.2 * len(picked), 10), 6.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    strip, below = fig.subfigures(2, 1, height_ratios=(1.2, 1))
+    strip.suptitle(
+        f"{len(samples)} samples over the ground truth (grey), lower bodies in colour", fontsize=10
+    )
+    for k, frame in enumerate(picked):
+        ax = strip.add_subplot(1, len(picked), k + 1, projection="3d")
+        _draw_panel(ax, layers, frame, top)
+        _close_up(ax, azim)
+        ax.set_title(f"t = {frame / fps:.2f} s, APD {apd[frame]:.1f} cm", fontsize=9)
+    ax = below.add_subplot()
+    times = np.arange(len(truth)) / fps
+    lower = list(GROUPS["lower"])
+    for s, sample in enumerate(samples):
+        error = np.linalg.norm(sample[:, lower] - truth[:, lower], axis=-1).mean(axis=-1) * 100
+        ax.plot(
+            times, error, color=SAMPLE_COLOURS[s % len(SAMPLE_COLOURS)], lw=1, label=f"sample {s}"
+        )
+    ax.plot(times, apd, color="k", lw=2, label=f"lower-body APD, mean {apd.mean():.2f} cm")
+    ax.set(xlabel="time (s)", ylabel="lower body (cm)", xlim=(0, max(times[-1], 1 / fps)))
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="best", fontsize=7, ncols=2)
+    ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    with atomic_write(out) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    return out
+
+
 def _animation(
     panels: Sequence[_Panel],
     fps: float,
@@ -402,9 +473,49 @@ def compare(
     return out
 
 
+def compare_samples(
+    pred_paths: Sequence[str | Path],
+    gt_path: str | Path,
+    out_path: str | Path,
+    frames: int | None = None,
+    skeleton: Skeleton | None = None,
+) -> Path:
+    """Draw N >= 2 predictions of one sequence (its samples) over their ground truth ``gt_path``
+    into ``out_path``, each aligned by :func:`align`: ``.png`` is :func:`samples_strip`;
+    ``.gif``/``.mp4`` plays them overlaid on the grey ground truth."""
+    out, still = _output(out_path, frames)
+    if len(pred_paths) < 2:
+        raise ValueError(f"samples: give at least 2 predictions, got {len(pred_paths)}")
+    pairs = [align(path, gt_path, skeleton) for path in pred_paths]
+    spans = [
+        f"{Path(x).name}: {len(p.truth)} frames at {p.fps:g} Hz"
+        for x, p in zip(pred_paths, pairs, strict=True)
+    ]
+    if len({(len(p.truth), p.fps) for p in pairs}) > 1:
+        raise ValueError(
+            f"the samples differ in frames or rate, unlike draws of one sequence: {'; '.join(spans)}"
+        )
+    truth, fps = pairs[0].truth, pairs[0].fps
+    samples = np.stack([p.prediction for p in pairs])
+    apd = lower_apd_cm(samples)
+    named = Path(gt_path).parent.name + "/" + Path(gt_path).name  # saved draws: the sequence
+    title = (f"{len(samples)} samples against {named}: lower-body APD {apd.mean():.2f} cm "
+             f"over {len(truth)} frames at {fps:g} Hz")  # fmt: skip
+    if still:
+        return samples_strip(truth, samples, fps, out, title, 6 if frames is None else frames)
+    layers = _sample_layers(truth, samples)
+
+    def caption(frame: int) -> str:
+        return f"{title}\nt = {frame / fps:.2f} s, lower-body APD {apd[frame]:.1f} cm"
+
+    _animation([("samples over ground truth (grey)", layers)], fps, out, frames, caption)
+    return out
+
+
 USAGE = """\
 mmar visualize NPZ --out OUT [--frames N] [--model MODEL]
-       mmar visualize --compare PRED GT --out OUT [--frames N] [--model MODEL]"""
+       mmar visualize --compare PRED GT --out OUT [--frames N] [--model MODEL]
+       mmar visualize --compare SAMPLE1 SAMPLE2 [SAMPLE ...] GT --out OUT [--frames N]"""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -423,9 +534,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--compare",
         type=Path,
-        nargs=2,
-        metavar=("PRED", "GT"),
-        help="draw prediction PRED against ground truth GT (AMASS-format, any frame rates)",
+        nargs="+",
+        metavar="FILE",
+        help="PRED GT: draw prediction PRED against ground truth GT (AMASS-format, any frame "
+        "rates); SAMPLE1 SAMPLE2 ... GT: several samples of one sequence overlaid on it",
     )
     parser.add_argument("--out", type=Path, required=True, help="output .png, .gif or .mp4")
     parser.add_argument(
@@ -441,14 +553,18 @@ def _parser() -> argparse.ArgumentParser:
 def cli(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    if (args.npz is None) == (args.compare is None):
-        parser.error("give one motion file NPZ, or --compare PRED GT")
+    too_few = args.compare is not None and len(args.compare) < 2
+    if (args.npz is None) == (args.compare is None) or too_few:
+        parser.error("give one motion file NPZ, or --compare PRED GT (or SAMPLE1 SAMPLE2 ... GT)")
     try:
         skeleton = None if args.model is None else skeleton_from_model_file(args.model)
         if args.compare is None:
             print(visualize(args.npz, args.out, args.frames, skeleton))
-        else:
+        elif len(args.compare) == 2:
             print(compare(*args.compare, args.out, args.frames, skeleton))
+        else:
+            *samples, gt = args.compare
+            print(compare_samples(samples, gt, args.out, args.frames, skeleton))
     except (SequenceError, ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -48,3 +48,18 @@ def test_loading_skips_writes_in_progress_and_names_bad_files(tmp_path):
         load_records(tmp_path)
     with pytest.raises(ValueError, match="needs 'id'"):
         write_record({"kind": "evaluate"}, tmp_path)
+
+
+def test_draw_settings_are_in_the_comparability_key_only_with_draws():
+    from mmar.results import comparability_key
+
+    before = {"seed": 0, "eval": {"protocol": "online", "decoding": {"mode": "soft"}}}
+    sampling = {"taus": [1.0], "top_k": 0, "top_p": 1.0}
+    default = {**before, "eval": {**before["eval"], "samples": 1, "sampling": sampling}}
+    assert comparability_key(default, "data") == comparability_key(before, "data")
+    other_taus = {**default, "eval": {**default["eval"], "sampling": {**sampling, "taus": [2.0]}}}
+    assert comparability_key(other_taus, "data") == comparability_key(before, "data")  # unused
+    drawn = {**default, "eval": {**default["eval"], "samples": 4}}
+    hotter = {**drawn, "eval": {**drawn["eval"], "sampling": {**sampling, "taus": [2.0]}}}
+    keys = {comparability_key(c, "data") for c in (before, drawn, hotter)}
+    assert len(keys) == 3

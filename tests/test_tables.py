@@ -354,3 +354,80 @@ def test_bad_inputs_are_named(tmp_path, capsys):
         capsys.readouterr().err
     )
     assert not (tmp_path / "out").exists()
+
+
+def _draw(settings, mpjpe=(6.0, 5.0), apd=(2.0, 1.5, 4.0, 1.0), tokens=None, jitter=900.0):
+    """A draw entry of a record's multimodality block (mean, best; APD all, lower, hands, root)."""
+    return {
+        "settings": settings,
+        "metrics": {"mpjpe": dict(zip(("mean", "best"), mpjpe, strict=True)),
+                    "lower_pe": {"mean": 8.0, "best": 7.0}, "jitter": {"mean": jitter}},
+        "apd": dict(zip(("all", "lower", "hands", "root"), apd, strict=True)),
+        "tokens": None if tokens is None else {"scales": [5, 10, 20][-len(tokens):], "differ": tokens},
+    }  # fmt: skip
+
+
+def drawn(runs, draws, ablation="none", model="motionmar", seed=0, samples=8, **metrics):
+    """A train record with draws (eval.samples = ``samples``)."""
+    record = json.loads(train(runs, data="synthetic", ablation=ablation, model=model, seed=seed,
+                              **metrics).read_text())  # fmt: skip
+    (runs / f"{record['id']}.json").unlink()
+    block = {"samples": samples, "seed": seed, "draws": draws}
+    write_record({**record, "multimodality": block, "comparable": f"drawn-{ablation}"}, runs)
+
+
+TAU = {"mode": "sample", "top_k": 0, "top_p": 1.0, "guidance": 1.0}
+
+
+def test_the_multimodality_table_shows_each_way_of_drawing_and_nothing_else_does(tmp_path):
+    runs = tmp_path / "runs"
+    train(runs, data="synthetic", mpjpe=5.0)  # no draws: the other tables', not this one's
+    for seed, apd in ((0, 2.0), (1, 4.0)):
+        drawn(runs, [_draw({**TAU, "tau": 1.0}, apd=(apd, 1.5, 4.0, 1.0), tokens=[0.1, 0.2, 0.3]),
+                     _draw({**TAU, "tau": 2.75, "top_k": 50}, tokens=[0.5, 0.6, 0.7])],
+              seed=seed, mpjpe=5.5)  # fmt: skip
+    drawn(runs, [_draw({"noise": "fresh", "sample_steps": 5})], model="sage")
+    drawn(runs, [_draw({"mode": "continuous"}, mpjpe=(7.0, 7.0), apd=(0, 0, 0, 0))],
+          ablation="continuous_ae")  # fmt: skip
+    drawn(runs, [_draw({**TAU, "tau": 1.0}, tokens=[0.25])], ablation="no_tmt")
+    out = tables(tmp_path)
+    table = out / "multimodality_synthetic.md"
+    _, *rows = markdown_rows(table)
+    assert [(r[0], r[1]) for r in rows] == [
+        ("MotionMAR", "τ 1, N=8, n=2"), ("MotionMAR", "τ 2.75, top-k 50, N=8, n=2"),
+        ("MotionMAR w/o TMT", "τ 1, N=8, n=1"),
+        ("MotionMAR (continuous AE)", "regressed latents, N=8, n=1"),
+        ("SAGE", "fresh noise, 5 DDIM steps, N=8, n=1"),
+    ]  # fmt: skip
+    cold = row(table, "MotionMAR", "τ 1,")
+    assert cold["APD [cm]"] == "3.00 ± 1.41" and cold["APD lower [cm]"] == "1.50 ± 0.00"
+    assert (
+        cold["MPJPE mean [cm]"] == "6.00 ± 0.00" and cold["MPJPE best-of-N [cm]"] == "5.00 ± 0.00"
+    )
+    assert cold["MPJPE, test decoding [cm]"] == "5.50 ± 0.00"  # the record's own metric
+    assert cold["Jitter mean [10^2 m/s^3]"] == "9.00 ± 0.00"
+    assert cold["Tokens differing [%], coarse → fine"] == "10.0 / 20.0 / 30.0"
+    assert row(table, "MotionMAR w/o TMT", "τ")["Tokens differing [%], coarse → fine"] == "25.0"
+    assert row(table, "SAGE", "fresh")["Tokens differing [%], coarse → fine"] == "–"
+    assert row(table, "MotionMAR (continuous AE)", "regressed")["APD [cm]"] == "0.00"
+    assert "best-of-N: the lowest of them, chosen per sequence and per metric" in table.read_text()
+    # records with draws are in no other table: the main one holds the one record without
+    main = out / "main_synthetic.md"
+    assert [(r[0], r[1]) for r in markdown_rows(main)[1:] if r[1].startswith("ours")] == [
+        ("MotionMAR", "ours, n=1")
+    ]
+    assert (
+        not (out / "appendix_synthetic.md").exists()
+        and not (out / "ablation_synthetic.md").exists()
+    )
+    assert r"$\tau$ 2.75" in (out / "multimodality_synthetic.tex").read_text()
+    assert "| multimodality | synthetic |" in (out / "README.md").read_text()
+
+
+def test_a_multimodality_block_without_draws_is_named(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    train(runs, data="synthetic")
+    record = json.loads(train(runs, data="synthetic", seed=1).read_text())
+    write_record({**record, "id": record["id"] + "-bad", "multimodality": {"samples": 2}}, runs)
+    tables(tmp_path)
+    assert "its multimodality block has no list of draws" in capsys.readouterr().err

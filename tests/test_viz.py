@@ -179,3 +179,55 @@ def test_compare_refuses_files_without_common_times(walk_files, tmp_path, monkey
     with pytest.raises(RuntimeError, match="needs ffmpeg"):
         viz.compare(walk_files["pred"], walk_files["gt"], tmp_path / "none.mp4")
     assert not list(tmp_path.glob("none.*"))
+
+
+SAMPLE_RGB = ((31, 119, 180), (255, 127, 14), (44, 160, 44))  # tab10: samples 0, 1, 2
+
+
+def _samples(walk_files, folder: Path, count: int) -> list[Path]:
+    """``count`` draws of the walk at 60 Hz, the lower body of sample s lifted by s cm."""
+    poses, trans = _walk()
+    paths = []
+    for s in range(count):
+        path = folder / f"sample_{s}.npz"
+        save_sequence(path, poses[::2], trans[::2] + np.array([0.0, 0.0, 0.01 * s]), GT_FPS / 2)
+        paths.append(path)
+    return paths
+
+
+def test_samples_are_overlaid_with_their_lower_bodies_in_colour(walk_files, tmp_path):
+    two, three = (_samples(walk_files, tmp_path, n) for n in (2, 3))
+    out2 = viz.compare_samples(two, walk_files["gt"], tmp_path / "two.png", frames=3)
+    out3 = viz.compare_samples(three, walk_files["gt"], tmp_path / "three.png", frames=3)
+    with Image.open(out2) as a, Image.open(out3) as b:
+        assert a.format == b.format == "PNG" and a.size == b.size
+        assert _has_colour(a, SAMPLE_RGB[1]) and not _has_colour(a, SAMPLE_RGB[2])
+        assert _has_colour(b, SAMPLE_RGB[2]) and _has_colour(b, (179, 179, 179))  # grey truth
+        assert not np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_lower_body_apd_per_frame_is_the_mean_over_pairs():
+    truth = np.zeros((4, 22, 3))
+    up, side = np.array([0.0, 0.0, 0.03]), np.array([0.0, 0.04, 0.0])
+    samples = np.stack([truth, truth + up, truth + side])
+    # pairs: 3 cm, 4 cm, and 5 cm apart (the 3-4-5 triangle)
+    np.testing.assert_allclose(viz.lower_apd_cm(samples), [4.0] * 4, rtol=1e-12)
+    bones = viz.sample_bones(1)
+    assert bones.count(viz.SAMPLE_COLOURS[1]) == 8  # the bones ending in a lower joint
+
+
+def test_samples_cli_and_its_errors(walk_files, tmp_path, capsys):
+    paths = _samples(walk_files, tmp_path, 3)
+    out = tmp_path / "samples.gif"
+    argv = ["--compare", *map(str, paths), str(walk_files["gt"]), "--out", str(out)]
+    assert viz.cli([*argv, "--frames", "3"]) == 0 and out.is_file()
+    with Image.open(out) as image:
+        assert image.n_frames == 3
+    short, _ = _walk()
+    save_sequence(tmp_path / "short.npz", short[:100:2], np.zeros((50, 3)), GT_FPS / 2)
+    bad = ["--compare", str(paths[0]), str(tmp_path / "short.npz"), str(walk_files["gt"])]
+    assert viz.cli([*bad, "--out", str(tmp_path / "bad.png")]) == 1
+    assert "differ in frames or rate" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        viz.cli(["--compare", str(paths[0]), "--out", str(out)])
+    assert exit_.value.code == 2 and "SAMPLE1 SAMPLE2 ... GT" in capsys.readouterr().err

@@ -125,6 +125,13 @@ class Evaluator:
         self.gt_rotations, self.skeleton = gt_rotations, skeleton
         self.device = torch.device(device) if device is not None else self._predictor_device()
 
+    def using(self, predictor: Predictor) -> Evaluator:
+        """This protocol, refiner and settings around another predictor (a sampling one)."""
+        return Evaluator(
+            predictor, self.refiner, self.protocol, self.window, self.batch_windows, self.fps,
+            self.gt_rotations, self.skeleton, self.device,
+        )  # fmt: skip
+
     def _predictor_device(self) -> torch.device:
         if isinstance(self.predictor, nn.Module):
             state = itertools.chain(self.predictor.parameters(), self.predictor.buffers())

@@ -4,8 +4,9 @@ A :class:`Family` declares its stages in training order: each stage's config sec
 the only place its defaults live), the stages it is trained from (handed to it as frozen networks
 under their stage names) and whether it makes its own training data (the refiners). It also says
 how its trained networks become the predictor and refiner of the evaluation protocol, its test-time
-settings (``eval:``), and which stages the paper counts. The pipeline (:mod:`mmar.pipeline`) is
-generic over families; ``conf/model/<family>.yaml`` picks one.
+settings (``eval:``), which stages the paper counts, and how its predictor draws several
+reconstructions of one input (``eval.samples``, :mod:`mmar.eval.sampling`). The pipeline
+(:mod:`mmar.pipeline`) is generic over families; ``conf/model/<family>.yaml`` picks one.
 
 :func:`register` puts every section dataclass into Hydra's ConfigStore (group ``schema``), so a
 family's YAML carries only what differs from the dataclasses, and a key or type that is not in
@@ -38,6 +39,8 @@ class StageSpec:
 
 # the family's trained networks by stage name, the job's config -> (predictor, refiner or None)
 PredictorBuilder = Callable[[Mapping[str, nn.Module], DictConfig], tuple[nn.Module, Any]]
+# the family's evaluated predictor, the job's config -> its mmar.eval.sampling.Sampler list
+SamplerBuilder = Callable[[nn.Module, DictConfig], list]
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,25 @@ class Family:
     predictor: PredictorBuilder
     predictor_stages: tuple[str, ...]  # what the predictor is made of (every job trains them)
     counted: tuple[str, ...] = field(default=())  # stages whose parameters the paper reports
+    samplers: SamplerBuilder | None = None  # None: its predictor cannot draw (no eval.samples)
+
+    def multimodality(
+        self, predictor, evaluator, split, cfg: DictConfig, max_sequences: int | None = None,
+        progress: bool = False, save_dir=None,
+    ) -> dict:  # fmt: skip
+        """The record's block of ``cfg.eval.samples`` draws of each sequence of ``split`` (its
+        first ``max_sequences``) by the family's samplers (:mod:`mmar.eval.sampling`)."""
+        from mmar.eval.sampling import multimodality
+
+        if self.samplers is None:
+            raise ValueError(
+                f"eval.samples={cfg.eval.samples}: {self.name}'s predictor cannot draw samples"
+            )
+        samplers = self.samplers(predictor, cfg)
+        return multimodality(
+            evaluator, samplers, split, cfg.eval.samples, int(cfg.seed), max_sequences, progress,
+            save_dir,
+        )  # fmt: skip
 
     def sections(self) -> dict[str, type]:
         """The config sections, by name, and their dataclasses (two stages may share one)."""

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from omegaconf import DictConfig
 from torch import nn
 
+from mmar.eval.sampling import Sampler
 from mmar.eval.settings import EvalSettings
 from mmar.families import Family, StageSpec
 from mmar.models.sage.decoder import NOISE, SagePredictor
@@ -31,6 +32,13 @@ class SageEval(EvalSettings):
     def __post_init__(self) -> None:
         if self.noise not in NOISE:
             raise ValueError(f"eval.noise must be one of {list(NOISE)}, got {self.noise!r}")
+
+
+def samplers(model: SagePredictor, cfg: DictConfig) -> list[Sampler]:
+    """Fresh diffusion noise per sample: each draw is seeded on its own, with the test noise
+    mode (fresh: every window from its own noise; shared: every window of a draw from one)."""
+    drawn = SagePredictor(model.upper, model.lower, model.decoder, model.steps, None, model.noise)
+    return [Sampler({"noise": model.noise, "sample_steps": model.steps}, drawn)]
 
 
 def predictor(networks: Mapping[str, nn.Module], cfg: DictConfig):
@@ -66,4 +74,5 @@ SAGE = Family(
     predictor_stages=("sage_upper", "sage_lower", "sage_decoder"),
     # the published preset has 136.47 M parameters over all five (the paper lists 137.35 M)
     counted=("sage_vqvae", "sage_upper", "sage_lower", "sage_decoder", "sage_refiner"),
+    samplers=samplers,
 )

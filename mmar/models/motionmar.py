@@ -5,6 +5,8 @@
 generated scale by scale with MAN's KV cache, then ``f_hat`` and the window's trackers go through
 the frozen decoder. The pipeline evaluates with it, and the refiner stage makes its training inputs
 with it (docs/model.md: frozen MAN and decoder in eval mode, test decoding settings).
+:meth:`MotionMARPredictor.recording` also hands out the code index MAN chose at every token
+position (the multimodality evaluation, docs/multimodality.md), without changing a number.
 
 :class:`Decoding` holds the test decoding settings (the config's ``eval.decoding``); the
 release decodes S1 softly with ``tau = 2.75`` and no guidance.
@@ -12,12 +14,15 @@ release decodes S1 softly with ``tau = 2.75`` and no guidance.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+import copy
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
 
 import torch
 from torch import Tensor, nn
 
+from mmar.models.fast import FastPath
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.quantizer import DECODE_MODES
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
@@ -94,7 +99,8 @@ class MotionMARPredictor(nn.Module):
     ``requires_grad``: the generator stage wraps its live MAN to validate it.
     The pipeline builds one from frozen model files (:mod:`mmar.families.motionmar`). ``seed``
     fixes the draws of ``mode="sample"``: the random generator is created on the first call's device and
-    advances from call to call, so a run is reproducible as a whole.
+    advances from call to call, so a run is reproducible as a whole (:meth:`reseed` starts it
+    again, from ``seed`` as it is then).
     """
 
     def __init__(
@@ -103,6 +109,8 @@ class MotionMARPredictor(nn.Module):
         man: MotionAutoregressiveNetwork,
         decoding: Mapping | Decoding | None = None,
         seed: int | None = None,
+        exact: bool = True,
+        precision: str = "fp32",
     ) -> None:
         super().__init__()
         check_compatible(tokenizer.config, man.config)
@@ -110,9 +118,68 @@ class MotionMARPredictor(nn.Module):
         self.decoding = Decoding.of(decoding)
         self.seed = seed
         self._rng: torch.Generator | None = None
+        self._sink: list[Tensor] | None = None
+        self.set_inference(exact, precision)
 
     def train(self, mode: bool = True) -> MotionMARPredictor:
         return super().train(False)
+
+    def set_inference(self, exact: bool = True, precision: str = "fp32") -> MotionMARPredictor:
+        """MAN's exact path (the default, what published numbers use) or its fast one in
+        ``precision`` auto | fp32 | bf16 | int8 (:mod:`mmar.models.fast`, docs/speed.md)."""
+        if exact and precision != "fp32":
+            raise ValueError(f"precision={precision!r} is the fast path's: pass exact=False")
+        self.exact, self.fast = exact, None if exact else FastPath(precision)
+        return self
+
+    def reseed(self) -> None:
+        """Draw from ``seed`` again, as if no window had been predicted yet."""
+        self._rng = None
+
+    def with_decoding(self, decoding: Mapping | Decoding, seed: int | None = None):
+        """The same networks and inference settings with another decoding (a sampling one)."""
+        other = copy.copy(self)  # shares the networks; every other setting carries over as is
+        other.decoding, other.seed = Decoding.of(decoding), seed
+        other._rng, other._sink = None, None
+        return other
+
+    @property
+    def token_scales(self) -> tuple[int, ...]:
+        """The token positions per scale that :meth:`recording` reports; () when there is no
+        discrete choice to report (continuous latents, or soft decoding's mixture of codes)."""
+        quantizer = self.tokenizer.quantizer
+        if quantizer.codebook is None or self.decoding.mode == "soft":
+            return ()
+        return tuple(quantizer.scales)
+
+    @contextlib.contextmanager
+    def recording(self) -> Iterator[list[Tensor]]:
+        """Within the block, every call appends the chosen code indices of its windows,
+        ``[N, sum(token_scales)]`` (coarse scale first), to the list it yields; nothing when
+        :attr:`token_scales` is ()."""
+        sink: list[Tensor] = []
+        self._sink = sink
+        try:
+            yield sink
+        finally:
+            self._sink = None
+
+    @contextlib.contextmanager
+    def _recorded(self) -> Iterator[None]:
+        """A forward hook on the codebook sees the very index tensors argmax or sampling looked
+        up, so recording cannot change what is generated (soft decoding never looks one up)."""
+        if self._sink is None or not self.token_scales:
+            yield
+            return
+        looked_up: list[Tensor] = []
+        hook = self.tokenizer.quantizer.codebook.register_forward_hook(
+            lambda module, args, output: looked_up.append(args[0])
+        )
+        try:
+            yield
+        finally:
+            hook.remove()
+        self._sink.append(torch.cat(looked_up, dim=1))
 
     def _draws(self, device: torch.device) -> torch.Generator | None:
         if self.seed is None or self.decoding.mode != "sample":
@@ -131,12 +198,16 @@ class MotionMARPredictor(nn.Module):
                 "call .eval() first (dropout and drop-path would corrupt the prediction)"
             )
         d = self.decoding
-        return self.man.generate(
-            trackers, self.tokenizer.quantizer, mode=d.mode, tau=d.tau,
-            top_k=d.top_k, top_p=d.top_p, guidance=d.guidance,
-            generator=self._draws(trackers.device),
-        )  # fmt: skip
+        with self._recorded():
+            return self.man.generate(
+                trackers, self.tokenizer.quantizer, mode=d.mode, tau=d.tau,
+                top_k=d.top_k, top_p=d.top_p, guidance=d.guidance,
+                generator=self._draws(trackers.device),
+                engine=None if self.fast is None else self.fast.engine(self.man),
+            )  # fmt: skip
 
     @torch.no_grad()
     def forward(self, trackers: Tensor) -> Tensor:
-        return self.tokenizer.decode(self.generate(trackers), trackers)
+        f_hat = self.generate(trackers)
+        decoder = self.tokenizer if self.fast is None else self.fast.decoder(self.tokenizer)
+        return decoder.decode(f_hat, trackers)

@@ -22,6 +22,7 @@ class Table:
     notes: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)  # ours: method -> seeds
     scope: str = ""  # a file-name suffix for an experiment other than the setting's main one
+    labels: list[str] | None = None  # column headers; None: the paper columns' (specs.COLUMNS)
 
     @property
     def stem(self) -> str:
@@ -146,22 +147,37 @@ def _notes(setting: str, source: str, columns: list, compare: bool, benches: lis
 def plan(frame: pd.DataFrame, paper: pd.DataFrame, benches: dict | None = None) -> list[Table]:
     """Every table the finished records call for: per setting and experiment the main comparison,
     then each paper table with a record of a method of its own. Records of different experiments
-    or protocols never share a table (:func:`scopes`); failed runs are in none."""
+    or protocols never share a table (:func:`scopes`); failed runs are in none. Records with
+    draws (``eval.samples >= 2``) are in their setting's multimodality table alone."""
+    from mmar.tables.multimodality import build_multimodality
+
     order = {s: i for i, s in enumerate(PAPER_SETTINGS.values())}
     ok = frame[frame["status"] == "ok"]
-    settings = sorted(set(ok["setting"]), key=lambda s: (order.get(s, len(order)), s))
+    drawn, ok = ok[ok["samples"] > 1], ok[ok["samples"] <= 1]  # draws: their own table only
+    settings = sorted(set(ok["setting"]) | set(drawn["setting"]),
+                      key=lambda s: (order.get(s, len(order)), s))  # fmt: skip
     tables = []
     for setting in settings:
-        for suffix, here in scopes(ok[ok["setting"] == setting]):
+        for suffix, here in _scopes(ok[ok["setting"] == setting]):
             methods = set(here["method"])
             specs = [MAIN, *(s for s in SPECS if set(s.wanted) & methods)]
-            for spec in specs:
-                table = build_table(spec, setting, here, paper, benches)
-                table.scope = suffix
-                if suffix:
-                    table.title += f" ({suffix[1:]})"
-                tables.append(table)
+            tables += [
+                _scoped(build_table(s, setting, here, paper, benches), suffix) for s in specs
+            ]
+        for suffix, here in _scopes(drawn[drawn["setting"] == setting]):
+            tables.append(_scoped(build_multimodality(setting, here), suffix))
     return tables
+
+
+def _scopes(part: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    return scopes(part) if len(part) else []
+
+
+def _scoped(table: Table, suffix: str) -> Table:
+    table.scope = suffix
+    if suffix:
+        table.title += f" ({suffix[1:]})"
+    return table
 
 
 def scopes(here: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:

@@ -44,8 +44,14 @@ def describe(record: Mapping) -> dict | None:
         raise ValueError(f"{odd[0]} is {row[odd[0]]!r}, not a text")
     tracked = data.get("tracked_joints")  # a failed run's unresolved config may hold a string
     row["trackers"] = len(tracked) if isinstance(tracked, list) else 0
+    row["samples"], row["draws"] = 1, None
     if row["status"] != "ok":
         return row
+    block = record.get("multimodality")
+    if block is not None:  # eval.samples >= 2: the multimodality table's, and only its
+        if not isinstance(block, Mapping) or not isinstance(block.get("draws"), list):
+            raise ValueError("its multimodality block has no list of draws")
+        row["samples"], row["draws"] = int(block["samples"]), block["draws"]
     metrics = record.get("metrics")
     if not isinstance(metrics, Mapping) or not metrics:
         raise ValueError(f"{record.get('path') or record['id']}: status 'ok' but no metrics")
@@ -61,7 +67,7 @@ def _experiment(record: Mapping, config: Mapping, data: Mapping) -> dict[str, st
     """What makes records comparable: the experiment (sizes), the protocol and the
     comparability key (:func:`mmar.results.comparability_key`; ``""`` where a record has no
     config, e.g. a baseline's, which is the same at any experiment)."""
-    from mmar.results import comparability_key
+    from mmar.results import comparability_key, comparable_eval
     from mmar.utils import stable_hash
 
     eval_config = config.get("eval") if isinstance(config.get("eval"), Mapping) else {}
@@ -70,9 +76,12 @@ def _experiment(record: Mapping, config: Mapping, data: Mapping) -> dict[str, st
     if key is None and record["kind"] == "train" and config:
         key = comparability_key(config, data.get("fingerprint"))
     if record["kind"] == "evaluate":  # a baseline or a trained model scored by mmar evaluate
-        fields = ("predictor", "protocol", "gt_rotations", "split", "meta", "eval")
+        fields = {k: record.get(k) for k in ("predictor", "protocol", "gt_rotations", "split")}
+        given = record.get("eval")  # without draws, hashed as before eval.samples existed
+        fields |= {"meta": record.get("meta"),
+                   "eval": comparable_eval(given) if isinstance(given, Mapping) else given}  # fmt: skip
         trained = record.get("predictor") == "trained"
-        key = stable_hash({k: record.get(k) for k in fields}) if trained else ""
+        key = stable_hash(fields) if trained else ""
     experiment = (record.get("meta") or {}).get("experiment")
     if not experiment:  # a baseline is the same at any experiment ("": it joins them all)
         experiment = "" if record["kind"] == "evaluate" and not key else "unnamed"
@@ -104,7 +113,7 @@ def records_frame(records: list[Mapping]) -> pd.DataFrame:
     """Every usable record; an ok rerun of a (setting, method, seed) of one experiment replaces
     the older one."""
     columns = ["id", "status", "setting", "method", "seed", "error", "trackers",
-               "experiment", "protocol", "key", *COLUMNS]  # fmt: skip
+               "experiment", "protocol", "key", "samples", "draws", *COLUMNS]  # fmt: skip
     frame = pd.DataFrame([r for r in map(describe, records) if r is not None], columns=columns)
     ok = frame[frame["status"] == "ok"]
     latest = ~ok.duplicated(["setting", "method", "seed", "key"], keep="last")

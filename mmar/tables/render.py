@@ -13,7 +13,7 @@ from mmar.utils import atomic_write, inside
 
 
 def _header(table: Table) -> list[str]:
-    return ["Method", "", *(COLUMNS[c][1] for c in table.columns)]
+    return ["Method", "", *(table.labels or [COLUMNS[c][1] for c in table.columns])]
 
 
 def to_markdown(table: Table) -> str:
@@ -27,7 +27,8 @@ def to_markdown(table: Table) -> str:
 
 _TEX = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
         "~": r"\textasciitilde{}", "\\": r"\textbackslash{}", "±": r"$\pm$", "Δ": r"$\Delta$",
-        "−": "$-$", "–": "--", "—": "---", "÷": r"$\div$", "…": r"\ldots{}"}  # fmt: skip
+        "−": "$-$", "–": "--", "—": "---", "÷": r"$\div$", "…": r"\ldots{}", "τ": r"$\tau$",
+        "→": r"$\rightarrow$"}  # fmt: skip
 
 
 def tex(text: str) -> str:

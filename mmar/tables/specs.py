@@ -93,6 +93,42 @@ SPECS = (
          triggers=("SAGE", "MotionMAR")),
 )  # fmt: skip
 MAIN = Spec("main", "Main comparison", (), "")
+# Not a paper table (docs/multimodality.md): records with draws (eval.samples >= 2) are in it and
+# in no other table, which their published metrics would only repeat.
+MULTIMODALITY = Spec(
+    "multimodality", "Multimodality: N reconstructions per sequence",
+    ("MotionMAR", ABLATIONS["no_tmt"], ABLATIONS["continuous_ae"], "SAGE"), "",
+)  # fmt: skip
+# column -> (where a draw entry of the record's block holds it, header); "published": the
+# record's own metric (its test decoding); jitter is divided by 100 as in the paper's tables
+MULTIMODAL_COLUMNS = {
+    "MPJPE_test": (("published", "mpjpe"), "MPJPE, test decoding [cm]"),
+    "MPJPE_mean": (("metrics", "mpjpe", "mean"), "MPJPE mean [cm]"),
+    "MPJPE_best": (("metrics", "mpjpe", "best"), "MPJPE best-of-N [cm]"),
+    "LowerPE_mean": (("metrics", "lower_pe", "mean"), "Lower PE mean [cm]"),
+    "LowerPE_best": (("metrics", "lower_pe", "best"), "Lower PE best-of-N [cm]"),
+    "Jitter_mean": (("metrics", "jitter", "mean"), "Jitter mean [10^2 m/s^3]"),
+    "APD_all": (("apd", "all"), "APD [cm]"),
+    "APD_lower": (("apd", "lower"), "APD lower [cm]"),
+    "APD_hands": (("apd", "hands"), "APD hands [cm]"),
+    "APD_root": (("apd", "root"), "APD root [cm]"),
+}
+TOKENS_LABEL = "Tokens differing [%], coarse → fine"
+
+
+def draw_label(settings: Mapping) -> str:
+    """How a draw entry's reconstructions were drawn, for its row."""
+    if settings.get("mode") == "continuous":
+        return "regressed latents"
+    if "tau" in settings:
+        extra = [f"top-k {settings['top_k']}"] if settings.get("top_k") else []
+        extra += [f"top-p {settings['top_p']:g}"] if settings.get("top_p", 1.0) < 1 else []
+        return ", ".join([f"τ {settings['tau']:g}", *extra])
+    if "noise" in settings:
+        return f"{settings['noise']} noise, {settings.get('sample_steps', '?')} DDIM steps"
+    return ", ".join(f"{k} {v}" for k, v in settings.items()) or "–"
+
+
 # Only in their own tables: the main comparison of an AMASS setting keeps to the paper's methods.
 VARIANTS = {m for spec in SPECS if spec.name != "efficiency" for m in spec.wanted}
 

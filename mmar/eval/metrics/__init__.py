@@ -46,6 +46,17 @@ def _one_sequence(tensor: Tensor) -> Tensor:
     return tensor[0] if is_batch else tensor
 
 
+def definition_at(definition: Definition | str, fps: float) -> Definition:
+    """The :class:`Definition` (or the one of that name) of a metric scored at ``fps``."""
+    if isinstance(definition, str):
+        if definition not in DEFINITIONS:
+            raise ValueError(f"unknown metric {definition!r}; known: {', '.join(DEFINITIONS)}")
+        definition = DEFINITIONS[definition]
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    return definition
+
+
 class SequenceMetric(Metric):
     """One published metric (a :class:`Definition` or its name), averaged per sequence.
 
@@ -64,14 +75,7 @@ class SequenceMetric(Metric):
 
     def __init__(self, definition: Definition | str, fps: float = 60, **kwargs) -> None:
         super().__init__(**kwargs)
-        if isinstance(definition, str):
-            if definition not in DEFINITIONS:
-                raise ValueError(f"unknown metric {definition!r}; known: {', '.join(DEFINITIONS)}")
-            definition = DEFINITIONS[definition]
-        if fps <= 0:
-            raise ValueError(f"fps must be positive, got {fps}")
-        self.definition = definition
-        self.fps = fps
+        self.definition, self.fps = definition_at(definition, fps), fps
         self.add_state("sequence", default=[], dist_reduce_fx="cat")
         self.add_state("total", default=[], dist_reduce_fx="cat")
         self.add_state("count", default=[], dist_reduce_fx="cat")

@@ -1,0 +1,4 @@
+# @package _global_
+# sweeps/multimodality: MotionMAR as released.
+defaults:
+  - override /ablation: none
