@@ -72,6 +72,7 @@ class Reconstructor:
 
     ``tracked_joints`` are the joints the trackers stand for (S1: head and wrists, S2: the pelvis
     too); ``tracker_dim`` 19 appends each tracker's observed flag (device-trained models).
+    ``precision`` sets the predictor's inference path (:meth:`set_precision`; None: as it is).
     """
 
     predictor: nn.Module
@@ -84,11 +85,30 @@ class Reconstructor:
     model: str = ""
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     offsets: dict | None = None  # per tracker name, a device's rigid offset (mmar.data.calibration)
+    precision: str | None = None
 
     def __post_init__(self) -> None:
         self.predictor.eval().to(self.device)
         if self.refiner is not None:
             self.refiner.eval().to(self.device)
+        if self.precision is not None:
+            self.set_precision(self.precision)
+
+    def set_precision(self, precision: str) -> Reconstructor:
+        """``exact`` (MAN's exact path, as evaluated) or MAN's fast path in ``auto`` | ``fp32`` |
+        ``bf16`` | ``int8`` (docs/speed.md); a predictor without a fast path runs only ``exact``."""
+        switch = getattr(self.predictor, "set_inference", None)
+        if precision != "exact" and switch is None:
+            raise ValueError(
+                f"{type(self.predictor).__name__} has no fast path: precision must be 'exact', "
+                f"got {precision!r}"
+            )
+        if switch is not None:
+            switch(
+                exact=precision == "exact", precision="fp32" if precision == "exact" else precision
+            )
+        self.precision = precision
+        return self
 
     @property
     def causal(self) -> bool:

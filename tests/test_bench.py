@@ -1,11 +1,22 @@
-"""What ``mmar bench`` counts: FLOPs of matrix products and of attention, on the CPU too."""
+"""What ``mmar bench`` counts: FLOPs of matrix products and of attention, on the CPU too; the
+reference workload, efficiencies and issue 18's targets as the benchmarks report them."""
 
 from __future__ import annotations
 
-import torch
+import json
+import sys
+import types
 
-from mmar.bench.generator import flops
+import pytest
+import torch
+from torch import nn
+
+import mmar.bench as bench
+from mmar.bench import measure, online
+from mmar.bench.generator import flops, targets
+from mmar.bench.reference import encoder
 from mmar.models.transformer import SelfAttention
+from tests.models.test_fast import tiny_predictor
 
 
 def test_flops_count_attention_on_the_cpu():
@@ -15,3 +26,105 @@ def test_flops_count_attention_on_the_cpu():
     scores_and_mix = 2 * 2 * frames * frames * width  # q k^T and p v, over all heads
     with torch.no_grad():
         assert flops(attention, torch.randn(1, frames, width)) == linears + scores_and_mix
+
+
+# --- the reference workload, efficiency and the online section (issue 18) --------------------
+
+STUB_REFERENCE = {
+    "flops_per_window": 1e9,
+    "fp32": {"gflops_per_second": 100.0, "windows_per_second": 100.0},
+    "bf16": {"gflops_per_second": 400.0, "windows_per_second": 400.0},
+}
+
+
+@pytest.fixture
+def stub_reference(monkeypatch):
+    monkeypatch.setattr(bench, "reference_figures", lambda device="cpu": STUB_REFERENCE)
+    monkeypatch.setattr(online, "reference_figures", lambda device="cpu": STUB_REFERENCE)
+
+
+def test_the_reference_is_counted_outside_torchs_fused_inference_kernel():
+    """In inference mode nn.TransformerEncoder takes its fused kernel, which the counter cannot
+    see; counted, it shows every product of the 8 layers: per token qkv, output, 2 FFN linears
+    (1.76 GFLOPs over 35 tokens) plus attention (0.02 GFLOPs)."""
+    width, ffn, depth, tokens = 512, 2048, 8, 35
+    linears = 2 * tokens * depth * (width * 3 * width + width * width + 2 * width * ffn)
+    attention = depth * 2 * 2 * tokens * tokens * width
+    with torch.inference_mode():
+        counted = flops(encoder(), torch.randn(1, tokens, width))
+    assert counted == linears + attention == 1_781_678_080
+    assert torch.backends.mha.get_fastpath_enabled()  # restored after counting
+
+
+def test_efficiency_is_against_the_reference_in_the_same_precision(stub_reference):
+    fp32 = bench.efficiency(2e9, 10.0, "fp32")
+    assert fp32["achieved_gflops_per_second"] == 20.0 and fp32["efficiency"] == 0.2
+    assert bench.efficiency(2e9, 10.0, "bf16")["efficiency"] == 0.05
+    int8 = bench.efficiency(2e9, 10.0, "int8")  # the reference has no int8: set against fp32
+    assert int8["reference_precision"] == "fp32" and int8["efficiency"] == 0.2
+
+
+def test_interleaved_timing_takes_the_calls_in_turn():
+    order = []
+    seconds = measure.interleaved_seconds(
+        {"a": lambda: order.append("a"), "b": lambda: order.append("b")}, warmup=1, repeats=3
+    )
+    assert order == ["a", "b", "a", "b", "a", "b", "a", "b"]
+    assert set(seconds) == {"a", "b"} and all(s >= 0 for s in seconds.values())
+
+
+def test_gru_flops_use_every_weight_once_per_frame():
+    gru = nn.GRU(132, 256, num_layers=2, bidirectional=True, batch_first=True)
+    weights = sum(w.numel() for name, w in gru.named_parameters() if name.startswith("weight"))
+    assert online.gru_flops(gru, 7) == 7 * 2 * weights
+
+
+def test_online_section_reports_every_path(stub_reference):
+    base = tiny_predictor()
+    models = online.predictors(base.tokenizer, base.man, base.decoding.as_dict(), online.PATHS)
+    one = torch.randn(1, 20, 3, 18)
+    with torch.inference_mode():
+        window_flops = online.path_flops(base.tokenizer, base.man, base.decoding.as_dict(),
+                                         online.PATHS, one)  # fmt: skip
+        figures = online.throughput(models, window_flops, [2], repeats=1, device="cpu")["2"]
+    # The fast path computes the AdaLN modulations (2 blocks x 6 and the head's 2 rows of width
+    # 32, from a 32-wide condition) once per window instead of once per scale: 2 fewer of them;
+    # everything else it counts alike (oneDNN's Linear included).
+    c = base.man.config
+    adaln = 2 * c.width * (c.depth * 6 + 2) * c.width
+    assert window_flops["exact"] - window_flops["fp32"] == (len(c.scales) - 1) * adaln
+    assert window_flops["fp32"] == window_flops["bf16"] == window_flops["int8"]
+    assert set(figures) == set(online.PATHS)
+    for path, f in figures.items():
+        expected = "bf16" if path == "bf16" else "fp32"
+        assert f["reference_precision"] == expected and f["frames_per_second"] > 0
+        assert f["efficiency"] == pytest.approx(
+            f["achieved_gflops_per_second"] / STUB_REFERENCE[expected]["gflops_per_second"]
+        )
+
+
+def test_targets_say_which_bounds_are_met():
+    section = {
+        "throughput": {"64": {"fp32": {"efficiency": 0.9, "efficiency_interleaved": 1.1},
+                              "int8": {"efficiency": 0.5}}},
+        "end_to_end_batch1": {
+            "threads1": {"refiner_frames": 61, "int8": {"vs_reference_fp32_interleaved": 0.3}}
+        },
+        "stream": {"threads1": {"frames": 10, "fp32": {"p99_over_median": 1.2}}},
+    }  # fmt: skip
+    checks = targets(section, torch.device("cpu"))
+    assert checks["efficiency_batch64/fp32"] == {"value": 1.1, "met": True}  # interleaved first
+    assert checks["efficiency_batch64/int8"]["met"] is False
+    assert checks["end_to_end_batch1/threads1/int8"] == {"value": 0.3, "met": False}
+    assert checks["stream_p99_over_median/threads1/fp32"]["met"] is True
+
+
+def test_every_record_carries_the_reference(monkeypatch, tmp_path, stub_reference):
+    module = types.ModuleType("fake_bench", "A stub benchmark.")
+    module.add_arguments = lambda parser: None
+    module.run = lambda args: {"figure": 1.0}
+    monkeypatch.setitem(sys.modules, "fake_bench", module)
+    monkeypatch.setitem(bench.BENCHMARKS, "fake", "fake_bench")
+    assert bench.cli(["fake", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "fake.json").read_text())
+    assert record["reference"] == STUB_REFERENCE and record["figure"] == 1.0

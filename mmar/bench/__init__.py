@@ -2,11 +2,17 @@
 
 Speed targets are checked here, never with timed assertions in tests. Each benchmark is a module of
 this package with a ``run(args) -> dict`` function and an ``add_arguments(parser)`` function.
+
+Every record carries ``reference``: the fixed workload of :mod:`mmar.bench.reference`, measured in
+the same run, so figures taken on a shared or different machine can be read against what that
+machine gave a plain Transformer at the time; :func:`efficiency` puts a benchmark's achieved
+GFLOP/s beside it.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import json
 import os
@@ -21,6 +27,7 @@ from mmar.paths import RESULTS_DIR
 from mmar.utils import write_json
 
 BENCHMARKS = {
+    "reference": "mmar.bench.reference",
     "prepare": "mmar.bench.prepare",
     "evaluate": "mmar.bench.evaluate",
     "tokenizer": "mmar.bench.tokenizer",
@@ -28,6 +35,8 @@ BENCHMARKS = {
     "sage": "mmar.bench.sage",
     "motion": "mmar.bench.motion",
     "stream": "mmar.bench.stream",
+    "accuracy": "mmar.bench.accuracy",
+    "training": "mmar.bench.training",
 }
 
 
@@ -37,6 +46,30 @@ def machine() -> dict:
         "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
         "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
     }  # fmt: skip
+
+
+@functools.cache
+def reference_figures(device: str = "cpu") -> dict:
+    """:func:`mmar.bench.reference.measure`, once per process and device."""
+    from mmar.bench.reference import measure
+
+    return measure(device)
+
+
+def efficiency(
+    flops_per_window: float, windows_per_second: float, precision: str = "fp32", device="cpu"
+) -> dict[str, float | str]:
+    """Achieved GFLOP/s and their ratio to the reference's in the same precision (int8, which the
+    reference does not run, is set against float32: the precision it replaces)."""
+    against = "bf16" if precision == "bf16" else "fp32"
+    reference = reference_figures(str(device))[against]["gflops_per_second"]
+    achieved = flops_per_window * windows_per_second / 1e9
+    return {
+        "achieved_gflops_per_second": achieved,
+        "reference_gflops_per_second": reference,
+        "reference_precision": against,
+        "efficiency": achieved / reference,
+    }
 
 
 def peak_rss_mb() -> dict[str, float]:
@@ -61,8 +94,13 @@ def cli(argv: list[str]) -> int:
         )
     args = parser.parse_args(argv)
     started = time.time()
+    device = str(getattr(args, "device", "cpu"))
+    reference_figures(device)  # before the benchmark, on an idle process
     result = importlib.import_module(BENCHMARKS[args.name]).run(args)
-    record = {"benchmark": args.name, "machine": machine(), "started": started, **result}
+    record = {
+        "benchmark": args.name, "machine": machine(), "started": started,
+        "reference": reference_figures(device), **result,
+    }  # fmt: skip
     path = args.out / f"{args.name}.json"
     write_json(path, record)
     json.dump(result, sys.stdout, indent=1, default=str)

@@ -8,7 +8,8 @@ Untrained weights cost the same as trained ones. Parameters count all five train
 part VQ-VAEs only serve training; the paper's 137.35 M counts them too).
 
 FLOPs per window as in ``mmar bench generator`` (``torch.utils.flop_counter``, batch 1, 2 FLOPs
-per multiply-add, elementwise work left out); the GRU's fused kernel is not counted.
+per multiply-add, elementwise work left out); the GRU's fused kernel is not counted. Each batch's
+achieved GFLOP/s is set against the reference workload's float32 figure (``efficiency``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import argparse
 
 import torch
 
+from mmar.bench import efficiency
 from mmar.bench.generator import best_seconds, count, flops
 from mmar.models.refiner import MotionRefiner, RefinerConfig
 from mmar.models.sage.decoder import FullBodyDecoder, FullBodyDecoderConfig, SagePredictor
@@ -66,6 +68,7 @@ def run(args: argparse.Namespace) -> dict:
                                    args.repeats)  # fmt: skip
             timing[str(batch)] = {
                 "ms_per_window": 1000 * seconds / batch, "windows_per_second": batch / seconds,
+                **efficiency(predictor_flops, batch / seconds, "fp32", device),
             }  # fmt: skip
         sequence = torch.randn(1, args.frames, 22, 6, device=device)
         refiner_seconds = best_seconds(refiner, sequence, args.repeats)

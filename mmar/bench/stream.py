@@ -3,7 +3,10 @@ bidirectional MRN, how far each lookahead's stream is from the whole-recording r
 
 The input is a synthetic take of every motion kind (deterministic, no data needed). ``--clips``
 also times ``mmar reconstruct`` end to end on a folder of recordings or bodies (e.g. the shared
-CMU clips), the model loaded once.
+CMU clips), the model loaded once. ``--precision`` picks MAN's inference path (docs/speed.md). Each
+setting's FLOPs per step (``torch.utils.flop_counter`` over one steady step, the GRU's products
+added from its sizes) give the achieved GFLOP/s at the median step and the efficiency against the
+reference workload.
 """
 
 from __future__ import annotations
@@ -30,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch intra-op threads (one step is small: a second thread mostly waits for the first)",
     )  # fmt: skip
     parser.add_argument("--clips", type=Path, help="also time mmar reconstruct on this folder")
+    parser.add_argument(
+        "--precision", choices=["exact", "auto", "fp32", "bf16", "int8"], default="exact",
+        help="MAN's inference path: exact, or the fast path in this precision",
+    )  # fmt: skip
 
 
 def _take(seconds: float, model):
@@ -59,6 +66,23 @@ def _stream(model, poses, lookahead: int) -> tuple[dict[int, np.ndarray], np.nda
     return out, np.asarray(ms)
 
 
+def _step_flops(model, poses, lookahead: int) -> int:
+    """FLOPs of one steady step: after the window and the lookahead have filled."""
+    from mmar.bench.measure import flops
+    from mmar.bench.online import gru_flops
+
+    stream = model.stream(lookahead=lookahead)
+    steady = min(len(poses) - 1, model.window + stream.lookahead + 1)
+    for t in range(steady):
+        stream.step(poses.rotation[t], poses.position[t], poses.observed[t])
+    t = steady
+    counted = flops(stream.step, poses.rotation[t], poses.position[t], poses.observed[t])
+    if model.refiner is None:
+        return counted
+    frames = 1 if model.causal else len(stream._pending)
+    return counted + gru_flops(model.refiner.gru, frames)
+
+
 def _difference_mm(streamed: dict[int, np.ndarray], whole) -> dict[str, float]:
     errors = np.stack(
         [np.linalg.norm(p - whole.positions[t], axis=-1) for t, p in streamed.items()]
@@ -70,14 +94,15 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     import mmar
+    from mmar.bench import efficiency
 
-    model = mmar.load(args.model)
+    model = mmar.load(args.model).set_precision(args.precision)
     poses = _take(args.seconds, model)
     started = time.perf_counter()
     whole = model.reconstruct(poses)
     result = {
         "model": Path(args.model).name, "frames": len(poses), "causal": model.causal,
-        "reconstruct_s": time.perf_counter() - started,
+        "reconstruct_s": time.perf_counter() - started, "precision": args.precision,
     }  # fmt: skip
     lookaheads = [0] if model.causal else args.lookaheads
     result["stream"] = {}
@@ -86,11 +111,16 @@ def run(args: argparse.Namespace) -> dict:
         for lookahead in lookaheads:
             streamed, ms = _stream(model, poses, lookahead)
             steady = ms[model.window :]  # after the padded start
+            median, step_flops = float(np.median(steady)), _step_flops(model, poses, lookahead)
+            fast = getattr(model.predictor, "fast", None)
+            resolved = None if fast is None else fast.resolved
+            precision = "bf16" if resolved == "bf16" else "fp32"  # int8 is set against fp32
             result["stream"][f"threads{threads}-lookahead{lookahead}"] = {
                 "latency_frames": 0 if model.causal else lookahead,
-                "step_ms_median": float(np.median(steady)),
-                "step_ms_p99": float(np.percentile(steady, 99)),
+                "step_ms_median": median, "step_ms_p99": float(np.percentile(steady, 99)),
                 "step_ms_max": float(steady.max()), **_difference_mm(streamed, whole),
+                "flops_per_step": step_flops,
+                **efficiency(step_flops, 1e3 / median, precision),
             }  # fmt: skip
     if args.clips:
         from mmar.reconstruct import _jobs, reconstruct_file

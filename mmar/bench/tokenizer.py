@@ -3,7 +3,9 @@
 A step is what training does per batch: the forward pass, every loss term at the release's weights
 (FK included), the backward pass and an AdamW step, on random windows of the right shapes (speed does
 not depend on the values). A few warm-up steps come first; the figure is the median of the timed
-steps. ``tiny`` is the test-sized preset, ``s1`` the published one (docs/model.md).
+steps, with the achieved GFLOP/s of forward + backward (``torch.utils.flop_counter`` over one step)
+against the reference workload's float32 figure. ``tiny`` is the test-sized preset, ``s1`` the
+published one (docs/model.md); ``mmar bench training`` measures every stage at the released sizes.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import time
 
 import torch
 
-from mmar.bench import peak_rss_mb
+from mmar.bench import efficiency, peak_rss_mb
+from mmar.bench.measure import flops
 
 PRESETS = {
     "tiny": {
@@ -61,15 +64,20 @@ def throughput(model: dict, batch: int, warmup: int, steps: int, device: str) ->
     stage = TokenizerStage({"model": model}, data).to(device).train()
     optimizer = stage.configure_optimizers()["optimizer"]
     windows = _random_batch(batch, device)
-    seconds = []
-    for i in range(warmup + steps):
-        _sync(device)
-        start = time.perf_counter()
+
+    def train_step() -> None:
         terms, _ = stage.loss_terms(windows)
         loss = stage.weighted(terms)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+
+    step_flops = flops(train_step)  # one more step, before the warm-up ones
+    seconds = []
+    for i in range(warmup + steps):
+        _sync(device)
+        start = time.perf_counter()
+        train_step()
         _sync(device)
         if i >= warmup:
             seconds.append(time.perf_counter() - start)
@@ -77,6 +85,8 @@ def throughput(model: dict, batch: int, warmup: int, steps: int, device: str) ->
     return {
         "batch": batch, "step_seconds": step, "windows_per_second": batch / step,
         "parameters": sum(p.numel() for p in stage.model.parameters()),
+        "flops_per_window": step_flops / batch,
+        **efficiency(step_flops / batch, batch / step, "fp32", device),
     }  # fmt: skip
 
 

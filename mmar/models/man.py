@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -97,6 +99,19 @@ class MANConfig:
     @property
     def out_dim(self) -> int:
         return self.code_dim if self.continuous else self.codebook_size
+
+
+# One generation step: the content of positions ``start..end`` -> their outputs ``[B, n, V]``.
+Step = Callable[[Tensor, int, int], Tensor]
+
+
+class Engine(Protocol):
+    """What runs SAC and MAN's blocks during ``rollout`` in place of the exact path
+    (``mmar.models.fast``)."""
+
+    sac: nn.Module
+
+    def stepper(self, control: Control) -> Step: ...
 
 
 @dataclass
@@ -302,6 +317,24 @@ class MotionAutoregressiveNetwork(nn.Module):
             x = block(x, cond, mask, None if caches is None else caches[i])
         return self.head(self.head_norm(x, cond))
 
+    def _stepper(self, control: Control, use_cache: bool) -> Step:
+        """The exact path's step: the outputs of positions ``start..end`` from their content."""
+        if use_cache:
+            caches = [LayerCache() for _ in self.blocks]
+
+            def cached(content: Tensor, start: int, end: int) -> Tensor:
+                return self._run(self._embed(content, control, start), control.cond, None, caches)
+
+            return cached
+        prefix: list[Tensor] = []
+
+        def recomputed(content: Tensor, start: int, end: int) -> Tensor:
+            prefix.append(content)
+            x = self._embed(torch.cat(prefix, dim=1), control, 0)
+            return self._run(x, control.cond, self.mask[:end, :end], None)[:, start:]
+
+        return recomputed
+
     def _steps(self) -> list[tuple[int, int]]:
         """Position spans generated together: whole scales, or single tokens in token mode."""
         if self.config.mask == "token":
@@ -321,11 +354,14 @@ class MotionAutoregressiveNetwork(nn.Module):
         guidance: float = 1.0,
         generator: torch.Generator | None = None,
         use_cache: bool = True,
+        engine: Engine | None = None,
     ) -> Rollout:
         """Generate scale by scale (token by token in token mode); call in eval mode.
 
         With ``use_cache`` each step feeds only its new positions and attends to the cached keys and
         values of earlier ones; without it every step recomputes the whole prefix (for checking).
+        ``engine`` runs SAC and the blocks instead of this module's exact path
+        (``mmar.models.fast``): decoding, guidance and the quantiser's steps stay the same code.
         """
         c = self.config
         if tuple(quantizer.scales) != c.scales:
@@ -334,18 +370,14 @@ class MotionAutoregressiveNetwork(nn.Module):
         guided = guidance != 1.0
         copies = 2 if guided else 1
         drop = torch.arange(copies * batch, device=trackers.device) >= batch
-        control = self.sac(trackers.repeat(copies, 1, 1, 1), drop)
-        caches = [LayerCache() for _ in self.blocks] if use_cache else None
-        content, prefix, outputs, token_codes = self._start(control), [], [], []
+        sac = self.sac if engine is None else engine.sac
+        control = sac(trackers.repeat(copies, 1, 1, 1), drop)
+        run = self._stepper(control, use_cache) if engine is None else engine.stepper(control)
+        content, outputs, token_codes = self._start(control), [], []
         f_hat = None
         sampling = dict(tau=tau, top_k=top_k, top_p=top_p, generator=generator)
         for step, (start, end) in enumerate(self._steps()):
-            if use_cache:
-                out = self._run(self._embed(content, control, start), control.cond, None, caches)
-            else:
-                prefix.append(content)
-                x = self._embed(torch.cat(prefix, dim=1), control, 0)
-                out = self._run(x, control.cond, self.mask[:end, :end], None)[:, start:]
+            out = run(content, start, end)
             if guided:
                 cond_out, uncond_out = out.chunk(2)
                 out = uncond_out + guidance * (cond_out - uncond_out)

@@ -1,0 +1,181 @@
+"""The online protocol's speed per inference path (``mmar bench generator``'s ``online`` section).
+
+The online protocol generates one 20-frame window per output frame, so output frames/s are windows
+per second. Per path (``exact``, the fast path in ``fp32`` / ``bf16`` / ``int8``, docs/speed.md)
+and batch: the predictor (SAC + MAN + decoder) timed with the paths' calls in turn (round robin:
+load on a shared machine falls on all of them alike), at the reference's batch with the reference
+workload in the same rotation. At batch 1 also end to end as a live stream runs it, on 1 and on 2
+threads (on shared cores one thread is often the faster: no thread waits for the other at each
+of the ~150 small products of a window): the predictor, then the released bidirectional MRN over
+the stream's ``context + 1 + lookahead`` frames, the reference (2 threads) in the rotation; and the
+latency of ``Reconstructor.stream().step`` (features, predictor, MRN, FK) over a synthetic take,
+the paths' streams fed frame by frame in turn.
+
+FLOPs per window are counted on the exact and on the fast path (the fast path does less: AdaLN once
+per window); the bf16 and int8 paths run the fast path's products. The GRU's fused kernel is
+invisible to the counter: its products are added from its sizes.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import numpy as np
+import torch
+from torch import nn
+
+from mmar.bench import efficiency, reference_figures
+from mmar.bench.measure import flops, interleaved_seconds, threads
+from mmar.bench.reference import BATCH as REFERENCE_BATCH
+from mmar.models.motionmar import MotionMARPredictor
+
+PATHS = ("exact", "fp32", "bf16", "int8")
+
+
+def gru_flops(gru: nn.GRU, frames: int) -> int:
+    """2 FLOPs per multiply-add of the three gates' input and hidden products, per frame."""
+    directions = 2 if gru.bidirectional else 1
+    total, inputs = 0, gru.input_size
+    for _ in range(gru.num_layers):
+        total += directions * 2 * 3 * gru.hidden_size * (inputs + gru.hidden_size)
+        inputs = directions * gru.hidden_size
+    return frames * total
+
+
+def precision_of(path: str) -> str:
+    """The precision a path runs in (the exact path is float32)."""
+    return "fp32" if path == "exact" else path
+
+
+def predictors(tokenizer, man, decoding: dict, paths) -> dict[str, MotionMARPredictor]:
+    return {
+        path: MotionMARPredictor(
+            tokenizer, man, decoding, exact=path == "exact", precision=precision_of(path)
+        )
+        for path in paths
+    }
+
+
+def path_flops(tokenizer, man, decoding: dict, paths, one: torch.Tensor) -> dict[str, int]:
+    """FLOPs per window of each path (the bf16 and int8 paths run the fast path's products)."""
+    exact = flops(MotionMARPredictor(tokenizer, man, decoding), one)
+    fast = flops(MotionMARPredictor(tokenizer, man, decoding, exact=False), one)
+    return {path: exact if path == "exact" else fast for path in paths}
+
+
+def throughput(models, window_flops, batches, repeats: int, device) -> dict:
+    """Output frames/s and efficiency per path and batch (see the module doc)."""
+    from mmar.bench.reference import PRECISIONS, TOKENS, WIDTH, encoder
+
+    reference = encoder(device)
+    tokens = torch.randn(REFERENCE_BATCH, TOKENS, WIDTH, device=device)
+    reference_flops = REFERENCE_BATCH * reference_figures(str(device))["flops_per_window"]
+    result = {}
+    for batch in batches:
+        trackers = torch.randn(batch, 20, 3, 18, device=device)
+        calls = {path: partial(model, trackers) for path, model in models.items()}
+        if batch == REFERENCE_BATCH:
+            for precision in PRECISIONS:
+                calls[f"reference_{precision}"] = partial(
+                    _reference_call, reference, tokens, precision, device
+                )
+        seconds = interleaved_seconds(calls, 1, repeats if batch > 1 else 4 * repeats, device)
+        interleaved = {
+            precision: reference_flops / seconds[f"reference_{precision}"] / 1e9
+            for precision in PRECISIONS
+            if f"reference_{precision}" in seconds
+        }
+        result[str(batch)] = {
+            path: _figures(batch, seconds[path], window_flops[path], path, device, interleaved)
+            for path in models
+        }
+    return result
+
+
+def _reference_call(model, tokens, precision: str, device) -> None:
+    from mmar.bench.reference import autocast
+
+    with autocast(precision, device):
+        model(tokens)
+
+
+def _figures(batch, seconds, window_flops, path, device, interleaved: dict) -> dict:
+    figures = {
+        "frames_per_second": batch / seconds, "ms_per_frame": 1e3 * seconds / batch,
+        **efficiency(window_flops, batch / seconds, precision_of(path), device),
+    }  # fmt: skip
+    against = figures["reference_precision"]
+    if against in interleaved:  # the reference timed in the same rotation: the steadier ratio
+        figures["reference_gflops_per_second_interleaved"] = interleaved[against]
+        figures["efficiency_interleaved"] = (
+            figures["achieved_gflops_per_second"] / interleaved[against]
+        )
+    return figures
+
+
+def end_to_end(
+    models, refiner, window_flops, frames: int, repeats: int, device, count: int
+) -> dict:
+    """Batch 1 on ``count`` threads: the predictor, then the MRN over the stream's frames (one
+    output frame), with the reference's float32 call (on its own 2 threads) in the same rotation."""
+    from mmar.bench.reference import THREADS, TOKENS, WIDTH, encoder
+
+    one = torch.randn(1, 20, 3, 18, device=device)
+    sequence = torch.randn(1, frames, 22, 6, device=device)
+    mrn_flops = flops(refiner, sequence) + gru_flops(refiner.gru, frames)
+
+    def step(model) -> None:
+        with threads(count):
+            model(one)
+            refiner(sequence)
+
+    def reference_call(model, tokens) -> None:
+        with threads(THREADS):
+            _reference_call(model, tokens, "fp32", device)
+
+    calls = {path: partial(step, model) for path, model in models.items()}
+    tokens = torch.randn(REFERENCE_BATCH, TOKENS, WIDTH, device=device)
+    calls["reference_fp32"] = partial(reference_call, encoder(device), tokens)
+    seconds = interleaved_seconds(calls, 2, 4 * repeats, device)
+    reference = reference_figures(str(device))["fp32"]["windows_per_second"]
+    interleaved = REFERENCE_BATCH / seconds.pop("reference_fp32")
+    result = {"threads": count, "refiner_frames": frames, "refiner_flops": mrn_flops,
+              "reference_fp32_windows_per_second_interleaved": interleaved}  # fmt: skip
+    for path, spent in seconds.items():
+        result[path] = {
+            "frames_per_second": 1 / spent,
+            "ms_per_frame": 1e3 * spent,
+            "vs_reference_fp32_windows_per_second": 1 / spent / reference,
+            "vs_reference_fp32_interleaved": 1 / spent / interleaved,
+            **efficiency(window_flops[path] + mrn_flops, 1 / spent, precision_of(path), device),
+        }
+    return result
+
+
+def stream_latency(models, refiner, seconds: float, count: int) -> dict:
+    """``stream().step`` per path at S1 sizes: median, p99 and max milliseconds after priming."""
+    import time
+
+    from mmar.bench.stream import _take
+    from mmar.reconstructor import Reconstructor
+
+    with threads(count):
+        builds = {path: Reconstructor(m, refiner, (15, 20, 21)) for path, m in models.items()}
+        poses = _take(seconds, next(iter(builds.values())))
+        streams = {path: r.stream() for path, r in builds.items()}
+        ms = {path: [] for path in streams}
+        for t in range(len(poses)):
+            for path, stream in streams.items():
+                started = time.perf_counter()
+                stream.step(poses.rotation[t], poses.position[t], poses.observed[t])
+                ms[path].append((time.perf_counter() - started) * 1e3)
+    window = next(iter(builds.values())).window
+    result = {}
+    for path, times in ms.items():
+        steady = np.asarray(times[window:])
+        median, p99 = float(np.median(steady)), float(np.percentile(steady, 99))
+        result[path] = {
+            "step_ms_median": median, "step_ms_p99": p99, "step_ms_max": float(steady.max()),
+            "p99_over_median": p99 / median,
+        }  # fmt: skip
+    return result | {"frames": len(poses), "threads": count}

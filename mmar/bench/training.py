@@ -1,0 +1,146 @@
+"""Training-step throughput of every MotionMAR stage at the released S1 sizes, with its efficiency.
+
+A step is what training does per batch: the stage's forward pass and every loss term at the
+release's weights (FK included), the backward pass and the optimiser's step (the release's AdamW
+groups; no gradient clipping or schedule, which are elementwise), on random inputs of the right
+shapes (speed does not depend on the values). Per stage, batch (``--batches``, default 64 and the
+released batch: 512 windows for the tokenizer and MAN, 1 clip of 500 frames for the MRN) and
+precision (float32, and bf16 autocast: the release trains MAN in mixed precision): the median of
+``--steps`` timed steps after ``--warmup``, windows/s (the MRN: clips/s and frames/s), and the
+achieved GFLOP/s of forward + backward against the reference workload in the same precision.
+
+FLOPs are counted on one step by ``torch.utils.flop_counter`` (backward included); the GRU's fused
+kernel is invisible to it, so its products are added from its sizes, backward as twice forward.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from hydra.utils import instantiate
+
+from mmar.bench import efficiency, peak_rss_mb
+from mmar.bench.measure import flops, median_seconds
+
+STAGES = ("tokenizer", "generator", "refiner")
+RELEASED_BATCH = {"tokenizer": 512, "generator": 512, "refiner": 1}
+CLIP_FRAMES = 500  # the MRN's training clip (mmar.stages.refiner.RefinerSection)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
+    parser.add_argument(
+        "--batches", nargs="+", default=["64", "released"], help="per step: numbers or 'released'"
+    )
+    parser.add_argument(
+        "--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32", "bf16"]
+    )
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=3, help="timed steps (median)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+
+
+def dataset() -> dict:
+    from mmar.body import Skeleton
+
+    rest = Skeleton.smplh_male().rest_joints.tolist()
+    return {"tracked_joints": [15, 20, 21], "rest_joints": rest, "fps": 60, "window": 20}
+
+
+def random_batch(batch: int, frames: int, device) -> dict[str, torch.Tensor]:
+    shapes = {"targets": (22, 6), "trackers": (3, 18), "positions": (22, 3), "pred6d": (22, 6)}
+    return {k: torch.randn(batch, frames, *s, device=device) for k, s in shapes.items()}
+
+
+def build(stage: str, device):
+    """The stage at its released defaults and a step ``loss(batch)``; upstream stages random."""
+    from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
+    from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
+    from mmar.stages.generator import GeneratorStage
+    from mmar.stages.refiner import RefinerStage
+    from mmar.stages.tokenizer import TokenizerStage
+
+    torch.manual_seed(0)
+    if stage == "tokenizer":
+        module = TokenizerStage({"model": {}}, dataset())
+
+        def loss(batch):
+            return module.weighted(module.loss_terms(batch)[0])
+
+    elif stage == "generator":
+        module = GeneratorStage(None, dataset(), MotionTokenizer(TokenizerConfig()))
+
+        def loss(batch):
+            return module.loss_terms(batch)[0]
+
+    else:
+        tokenizer, man = (
+            MotionTokenizer(TokenizerConfig()),
+            MotionAutoregressiveNetwork(MANConfig()),
+        )
+        module = RefinerStage(None, dataset(), tokenizer, man)
+
+        def loss(batch):
+            terms = module.loss_terms(module.model(batch["pred6d"]), batch)
+            return sum(getattr(module.loss_config, name) * term for name, term in terms.items())
+
+    return module.to(device).train(), loss
+
+
+def gru_training_flops(module, batch: dict) -> int:
+    """The MRN's GRU products per step (forward, and backward as twice forward)."""
+    from mmar.bench.online import gru_flops
+
+    model = getattr(module, "model", None)
+    if model is None or not hasattr(model, "gru"):
+        return 0
+    clips, frames = batch["pred6d"].shape[:2]
+    return 3 * clips * gru_flops(model.gru, frames)
+
+
+def throughput(stage: str, batch_size: int, precision: str, warmup: int, steps: int, device):
+    from mmar.bench.reference import autocast
+
+    module, loss = build(stage, device)
+    optimizer = instantiate(module.config["optim"], _convert_="all")(module.parameter_groups())
+    frames = CLIP_FRAMES if stage == "refiner" else module.window
+    batch = random_batch(batch_size, frames, device)
+
+    def step() -> None:
+        with autocast(precision, torch.device(device)):
+            value = loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        value.backward()
+        optimizer.step()
+
+    step_flops = flops(step) + gru_training_flops(module, batch)
+    seconds = median_seconds(step, warmup, steps, device)
+    result = {
+        "batch": batch_size, "frames": frames, "precision": precision, "step_seconds": seconds,
+        "windows_per_second": batch_size / seconds, "flops_per_step": step_flops,
+        "flops_per_window": step_flops / batch_size,
+        **efficiency(step_flops / batch_size, batch_size / seconds, precision, device),
+    }  # fmt: skip
+    if stage == "refiner":
+        result["frames_per_second"] = batch_size * frames / seconds
+    return result
+
+
+def run(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(args.threads)
+    results = {}
+    for stage in args.stages:
+        for batch in args.batches:
+            size = RELEASED_BATCH[stage] if batch == "released" else int(batch)
+            for precision in args.precisions:
+                key = f"{stage}/batch{size}/{precision}"
+                results[key] = throughput(
+                    stage, size, precision, args.warmup, args.steps, args.device
+                )
+    return {
+        "device": args.device, "threads": args.threads, "warmup": args.warmup,
+        "steps": args.steps, "released_batch": RELEASED_BATCH, "steps_measured": results,
+        **peak_rss_mb(),
+    }  # fmt: skip
