@@ -48,3 +48,22 @@ def test_a_preempted_job_is_requeued_and_resumes_exactly(tmp_path):
     for name, tensor in weights[0]["state_dict"].items():
         assert torch.equal(tensor, weights[1]["state_dict"][name]), name
     assert record["metrics"] == plain["metrics"]
+
+
+def test_the_slurm_launcher_takes_its_resources_as_overrides():
+    """What `-m hydra/launcher=slurm` submits with (no SLURM here: the composed launcher)."""
+    from hydra import compose, initialize_config_dir
+
+    import mmar.config  # noqa: F401  (the structured configs conf/ uses)
+    from mmar.paths import CONF_DIR
+
+    overrides = ["hydra/launcher=slurm", "hydra.launcher.partition=gpu",
+                 "hydra.launcher.gpus_per_node=4", "hydra.launcher.timeout_min=600",
+                 "hydra.launcher.mem_gb=200", "trainer=ddp", "trainer.devices=4"]  # fmt: skip
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides, return_hydra_config=True)
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher")
+    assert (launcher.partition, launcher.gpus_per_node, launcher.tasks_per_node) == ("gpu", 4, 4)
+    assert (launcher.timeout_min, launcher.mem_gb, launcher.max_num_timeout) == (600, 200, 20)
+    assert cfg.trainer.devices == launcher.tasks_per_node  # one process per GPU
