@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mmar.data.amass import SequenceError
+from mmar.models.precision import CHOICES as PRECISIONS
 
 INPUTS = (".npz", ".csv", ".bvh")
 PICTURES = ("png", "gif", "mp4")
@@ -124,6 +125,9 @@ def _parser() -> argparse.ArgumentParser:
         help="also draw it (beside the ground truth when there is one)",
     )
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    add("--precision", choices=("exact", *PRECISIONS), default="exact",
+        help="MAN's inference path (docs/speed.md): exact (default), or the fast path in fp32 "
+        "(equal to 1e-5), bf16, int8 or auto")  # fmt: skip
     add("--override", action="append", default=[], metavar="KEY=VALUE",
         help="Hydra override for a stage-folder model (e.g. data=amass_s2); repeatable")  # fmt: skip
     add("--no-progress", action="store_true")
@@ -142,6 +146,8 @@ def cli(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     model = mmar.load(args.model, args.override, args.device)
+    if args.precision != "exact":
+        model.set_precision(args.precision)
     started, failed, stems = time.perf_counter(), 0, {}
     with Progress(disable=args.no_progress, transient=True) as bar:
         task = bar.add_task("reconstructing", total=len(jobs))

@@ -186,6 +186,24 @@ def _geodesic(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return torch.arccos(cos.clamp(-1, 1)).numpy()
 
 
+def test_mmar_reconstruct_on_the_fast_path_gives_the_exact_body(records, tmp_path):
+    from mmar.data.amass import load_sequence, save_sequence
+    from mmar.reconstruct import cli
+
+    poses, trans = _body()
+    save_sequence(tmp_path / "in" / "walk_poses.npz", poses, trans, 60.0)
+    bodies = {}
+    for precision in ("exact", "fp32"):
+        out = tmp_path / precision
+        argv = [str(tmp_path / "in"), "--model", records["none"], "--out", str(out)]
+        assert cli([*argv, "--precision", precision, "--no-progress"]) == 0
+        bodies[precision] = load_sequence(out / "walk_poses.npz")
+    # the fast float32 path decodes the exact one's 6D to 1e-5 (tests/models/test_fast.py);
+    # the refiner and the conversion to axis-angle may grow that tenfold, not more
+    np.testing.assert_allclose(bodies["fp32"].poses, bodies["exact"].poses, atol=1e-4)
+    assert not np.array_equal(bodies["fp32"].poses, bodies["exact"].poses)  # another path ran
+
+
 def test_mmar_reconstruct_needs_inputs(records, tmp_path, capsys):
     from mmar.reconstruct import cli
 
