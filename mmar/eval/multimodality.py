@@ -24,10 +24,16 @@ import itertools
 import torch
 from torch import Tensor
 from torchmetrics import Metric, MetricCollection
-from torchmetrics.utilities import dim_zero_cat
 
 from mmar.body import GROUPS
-from mmar.eval.metrics import _NO_SEQUENCE, DEFINITIONS, ERROR_METRICS, _sequence_key, definition_at
+from mmar.eval.metrics import (
+    _NO_SEQUENCE,
+    DEFINITIONS,
+    ERROR_METRICS,
+    _sequence_key,
+    definition_at,
+    sums_per_sequence,
+)
 from mmar.eval.metrics.functional import CENTIMETRES, Definition, Motion
 
 APD_GROUPS = ("all", "lower", "hands", "root")
@@ -77,14 +83,7 @@ class _PerSequence(Metric):
     def _means(self) -> Tensor:
         """Per-sequence means ``[sequences, columns]``; rows of one key (two processes scored the
         same sequence) are merged."""
-        keys, totals, counts = map(dim_zero_cat, (self.sequence, self.total, self.count))
-        # updates without sequence_id get keys of their own, negative and so unlike any given id
-        keys = torch.where(
-            keys == _NO_SEQUENCE, -1 - torch.arange(len(keys), device=keys.device), keys
-        )
-        unique, group = torch.unique(keys, return_inverse=True)
-        totals = totals.new_zeros(len(unique), totals.shape[1]).index_add_(0, group, totals)
-        counts = counts.new_zeros(len(unique), counts.shape[1]).index_add_(0, group, counts)
+        totals, counts = sums_per_sequence(self.sequence, self.total, self.count)
         return totals / counts
 
     def forward(self, *args, **kwargs):

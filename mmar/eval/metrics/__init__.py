@@ -19,7 +19,13 @@ from torchmetrics.utilities import dim_zero_cat
 
 from mmar.eval.metrics.functional import DEFINITIONS, ERROR_METRICS, Definition, Motion
 
-__all__ = ["DEFINITIONS", "ERROR_METRICS", "SequenceMetric", "metric_collection"]
+__all__ = [
+    "DEFINITIONS",
+    "ERROR_METRICS",
+    "SequenceMetric",
+    "metric_collection",
+    "sums_per_sequence",
+]
 
 _NO_SEQUENCE = -1  # the key of an update without sequence_id: a sequence of its own
 
@@ -44,6 +50,19 @@ def _one_sequence(tensor: Tensor) -> Tensor:
     """Validation batches hold one whole sequence, ``[1, T, 22, 3]``."""
     is_batch = isinstance(tensor, Tensor) and tensor.ndim == 4 and len(tensor) == 1
     return tensor[0] if is_batch else tensor
+
+
+def sums_per_sequence(keys: list, totals: list, counts: list) -> tuple[Tensor, Tensor]:
+    """The cat-list states' error sums and term counts summed per sequence key (the rows of a
+    sequence that several updates or processes scored become one); rows ``[n, ...]``."""
+    keys, totals, counts = map(dim_zero_cat, (keys, totals, counts))
+    # updates without sequence_id get keys of their own, negative and so unlike any given id
+    distinct = -1 - torch.arange(len(keys), device=keys.device)
+    keys = torch.where(keys == _NO_SEQUENCE, distinct, keys)
+    unique, group = torch.unique(keys, return_inverse=True)
+    totals = totals.new_zeros(len(unique), *totals.shape[1:]).index_add_(0, group, totals)
+    counts = counts.new_zeros(len(unique), *counts.shape[1:]).index_add_(0, group, counts)
+    return totals, counts
 
 
 def definition_at(definition: Definition | str, fps: float) -> Definition:
@@ -114,13 +133,7 @@ class SequenceMetric(Metric):
     def compute(self) -> Tensor:
         if len(self.count) == 0:
             return torch.tensor(float("nan"), dtype=torch.float64, device=self.device)
-        keys, totals, counts = map(dim_zero_cat, (self.sequence, self.total, self.count))
-        # updates without sequence_id get keys of their own, negative and so unlike any given id
-        distinct = -1 - torch.arange(len(keys), device=keys.device)
-        keys = torch.where(keys == _NO_SEQUENCE, distinct, keys)
-        unique, group = torch.unique(keys, return_inverse=True)
-        totals = totals.new_zeros(len(unique)).index_add_(0, group, totals)
-        counts = counts.new_zeros(len(unique)).index_add_(0, group, counts)
+        totals, counts = sums_per_sequence(self.sequence, self.total, self.count)
         scored = counts > 0
         return (totals[scored] / counts[scored]).mean()
 
