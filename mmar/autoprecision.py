@@ -13,14 +13,12 @@ job name the same concrete precision.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 
 import torch
 
-from mmar.models.precision import has_bf16_units, machine_key
-from mmar.utils import write_json
+from mmar.models.precision import has_bf16_units, machine_key, measured_once
 
 CACHE_FILE = "training_precision.json"
 LIGHTNING = {"fp32": "32-true", "bf16": "bf16-mixed"}
@@ -38,17 +36,12 @@ def resolve(precision: str, accelerator: str = "cpu") -> str:
         return LIGHTNING["fp32"]
     from mmar.paths import cache_dir
 
-    path, key = cache_dir() / CACHE_FILE, machine_key(device)
-    try:
-        cached = json.loads(path.read_text())
-    except (OSError, ValueError):
-        cached = {}
-    if key not in cached:
+    def choose() -> dict:
         seconds = {p: step_seconds(p, device) for p in LIGHTNING}
         choice = "bf16" if seconds["fp32"] >= MARGIN * seconds["bf16"] else "fp32"
-        cached[key] = {"choice": choice, "seconds": seconds}
-        write_json(path, cached)
-    return LIGHTNING[cached[key]["choice"]]
+        return {"choice": choice, "seconds": seconds}
+
+    return LIGHTNING[measured_once(cache_dir() / CACHE_FILE, machine_key(device), choose)]
 
 
 def step_seconds(precision: str, device: torch.device) -> float:

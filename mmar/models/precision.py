@@ -14,13 +14,15 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import os
 import platform
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
+
+from mmar.utils import write_json
 
 CHOICES = ("auto", "fp32", "bf16", "int8")
 CACHE_FILE = "inference_precision.json"
@@ -80,14 +82,26 @@ def resolve(precision: str, man) -> str:
     device = next(man.parameters()).device
     if not has_bf16_units(device):
         return "fp32"
-    key = f"{machine_key(device)} | {model_key(man)}"
-    path = cache_path()
-    cached = _read(path)
-    if key not in cached:
+
+    def choose() -> dict:
         seconds = {p: measure(man, p) for p in ("fp32", "bf16")}
         faster = all(seconds["bf16"][b] < seconds["fp32"][b] for b in seconds["fp32"])
-        cached[key] = {"choice": "bf16" if faster else "fp32", "seconds": seconds}
-        _write(path, cached)
+        return {"choice": "bf16" if faster else "fp32", "seconds": seconds}
+
+    return measured_once(cache_path(), f"{machine_key(device)} | {model_key(man)}", choose)
+
+
+def measured_once(path: Path, key: str, choose: Callable[[], dict]) -> str:
+    """``choose()``'s ``{"choice": ..., "seconds": ...}`` for ``key``, measured the first time
+    and kept in the JSON file ``path`` (written atomically: several processes may measure at
+    once, and the last complete file wins)."""
+    try:
+        cached = json.loads(path.read_text())
+    except (OSError, ValueError):
+        cached = {}
+    if key not in cached:
+        cached[key] = choose()
+        write_json(path, cached)
     return cached[key]["choice"]
 
 
@@ -122,18 +136,3 @@ def _window(engine, control, steps) -> None:
         out = run(content, start, end)
     if out.is_cuda:
         torch.cuda.synchronize(out.device)
-
-
-def _read(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _write(path: Path, data: dict) -> None:
-    """Atomically (several processes may measure at once; the last complete file wins)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    tmp.replace(path)
