@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,6 +139,20 @@ def stage_module(name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore
     return stage_cls(section, dataset_info(store, cfg.data), **upstream, **extra)
 
 
+def train_stage(
+    name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs, entry: StageEntry,
+    resume: Path | None, loggers: Sequence = (), progress: bool = False,
+) -> L.LightningModule:  # fmt: skip
+    """Fit stage ``name`` into ``entry`` (from checkpoint ``resume`` if given): the same on every
+    rank of a DDP job but for the loggers and the progress bar (rank 0's)."""
+    fit = stage_config(name, cfg)[1]
+    L.seed_everything(cfg.seed, workers=True)
+    module = stage_module(name, spec, cfg, store, runs, entry)
+    trainer = make_trainer(entry, cfg.trainer, fit, list(loggers), stage_callbacks(cfg), progress)
+    fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer, resume)
+    return module
+
+
 def run_stage(
     name: str, spec: StageSpec, cfg: DictConfig, store: MotionStore, runs: dict, loggers,
     ranks: Ranks | None = None,
@@ -168,13 +182,10 @@ def run_stage(
         })  # fmt: skip
         log.info("stage %s: training, %d epochs (%s)", name, fit["epochs"], entry.path)
         started = time.perf_counter()
-        L.seed_everything(cfg.seed, workers=True)
-        module = stage_module(name, spec, cfg, store, runs, entry)
         stage_loggers = [*loggers(name), StageHistory(entry.history_file)]
-        trainer = make_trainer(
-            entry, cfg.trainer, fit, stage_loggers, stage_callbacks(cfg), progress=cfg.progress
+        module = train_stage(
+            name, spec, cfg, store, runs, entry, resume, stage_loggers, progress=cfg.progress
         )
-        fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer, resume)
         seconds = time.perf_counter() - started
         log.info("stage %s: trained in %.0f s", name, seconds)
         parameters = trainable_parameters(module)
@@ -196,12 +207,8 @@ def follow_stage(
     decision = ranks.follow(f"stage-{name}")
     entry = StageEntry(name, decision["key"], Path(decision["path"]))
     if decision["train"]:
-        fit = stage_config(name, cfg)[1]
-        L.seed_everything(cfg.seed, workers=True)
-        module = stage_module(name, spec, cfg, store, runs, entry)
-        trainer = make_trainer(entry, cfg.trainer, fit, False, stage_callbacks(cfg), False)
-        resume = decision["resume"] and Path(decision["resume"])
-        fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer, resume or None)
+        resume = Path(decision["resume"]) if decision["resume"] else None
+        train_stage(name, spec, cfg, store, runs, entry, resume)
         ranks.follow(f"saved-{name}")
     return StageRun(entry, not decision["train"], 0.0, 0)
 
