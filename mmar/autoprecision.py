@@ -13,17 +13,15 @@ job name the same concrete precision.
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import torch
 
+from mmar.bench.measure import median_seconds
 from mmar.models.precision import has_bf16_units, machine_key, measured_once
 
 CACHE_FILE = "training_precision.json"
 LIGHTNING = {"fp32": "32-true", "bf16": "bf16-mixed"}
 MARGIN = 1.1  # bf16 must be this many times faster to be chosen
-REPEATS = 5
+WARMUP, REPEATS = 1, 5
 
 
 def resolve(precision: str, accelerator: str = "cpu") -> str:
@@ -50,14 +48,10 @@ def step_seconds(precision: str, device: torch.device) -> float:
     layer = torch.nn.TransformerEncoderLayer(512, 8, 2048, batch_first=True, norm_first=True)
     layer = layer.to(device)
     x = torch.randn(64, 35, 512, device=device)
-    times = []
-    for i in range(REPEATS + 1):  # the first is a warm-up
-        started = time.perf_counter()
+
+    def step() -> None:
         with torch.autocast(device.type, torch.bfloat16, enabled=precision == "bf16"):
             loss = layer(x).float().square().mean()
         loss.backward()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        if i:
-            times.append(time.perf_counter() - started)
-    return statistics.median(times)
+
+    return median_seconds(step, WARMUP, REPEATS, device)

@@ -18,7 +18,7 @@ import argparse
 import torch
 from torch import nn
 
-from mmar.bench.measure import flops, median_seconds
+from mmar.bench.measure import flops, median_seconds, threads
 
 WIDTH, HEADS, FFN, DEPTH, TOKENS = 512, 8, 2048, 8, 35
 BATCH, THREADS, WARMUP, REPEATS = 64, 2, 3, 7
@@ -45,9 +45,7 @@ def autocast(precision: str, device: torch.device):
 def measure(device: torch.device | str = "cpu") -> dict:
     """The reference figures, on ``THREADS`` threads (the caller's thread count is restored)."""
     device = torch.device(device)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(THREADS)
-    try:
+    with threads(THREADS):
         model = encoder(device)
         x = torch.randn(BATCH, TOKENS, WIDTH, device=device)
         with torch.inference_mode():
@@ -61,8 +59,6 @@ def measure(device: torch.device | str = "cpu") -> dict:
                     "windows_per_second": BATCH / seconds,
                     "gflops_per_second": BATCH * window_flops / seconds / 1e9,
                 }
-    finally:
-        torch.set_num_threads(threads)
     workload = dict(
         width=WIDTH, heads=HEADS, ffn=FFN, depth=DEPTH, tokens=TOKENS, batch=BATCH,
         threads=THREADS, warmup=WARMUP, repeats=REPEATS, statistic="median",
