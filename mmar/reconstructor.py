@@ -249,9 +249,9 @@ class Stream:
         """Frame ``frame`` refined over the pending frames (its context and what follows it)."""
         frames = [f for f, _, _ in self._pending]
         sequence = torch.stack([p for _, p, _ in self._pending])
-        refined = self.model.refiner(sequence[None])[0]
         at = frames.index(frame)
-        return self._pose(frame, refined[at], self._pending[at][2])
+        refined = self.model.refiner.frame(sequence[None], at)[0]
+        return self._pose(frame, refined, self._pending[at][2])
 
     @torch.inference_mode()
     def flush(self) -> list[Pose]:

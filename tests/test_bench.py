@@ -77,6 +77,9 @@ def test_gru_flops_use_every_weight_once_per_frame():
     gru = nn.GRU(132, 256, num_layers=2, bidirectional=True, batch_first=True)
     weights = sum(w.numel() for name, w in gru.named_parameters() if name.startswith("weight"))
     assert online.gru_flops(gru, 7) == 7 * 2 * weights
+    # MotionRefiner.frame at frame 2 of 7: the last layer's directions run 3 and 5 steps
+    last = sum(w.numel() for n, w in gru.named_parameters() if n.startswith("weight") and "l1" in n)
+    assert online.gru_flops(gru, 7, at=2) == 7 * 2 * (weights - last) + (3 + 5) * 2 * last // 2
 
 
 def test_online_section_reports_every_path(stub_reference):

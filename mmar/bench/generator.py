@@ -136,7 +136,8 @@ def online_section(tokenizer, man, refiner, args, device) -> dict:
                                             device),
             "end_to_end_batch1": {
                 f"threads{n}": online.end_to_end(models, refiner, window_flops,
-                                                 CONTEXT + 1 + LOOKAHEAD, args.repeats, device, n)
+                                                 CONTEXT + 1 + LOOKAHEAD, CONTEXT, args.repeats,
+                                                 device, n)
                 for n in args.stream_threads
             },
         }  # fmt: skip

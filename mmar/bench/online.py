@@ -32,14 +32,19 @@ from mmar.models.motionmar import MotionMARPredictor
 PATHS = ("exact", "fp32", "bf16", "int8")
 
 
-def gru_flops(gru: nn.GRU, frames: int) -> int:
-    """2 FLOPs per multiply-add of the three gates' input and hidden products, per frame."""
+def gru_flops(gru: nn.GRU, frames: int, at: int | None = None) -> int:
+    """2 FLOPs per multiply-add of the three gates' input and hidden products, per frame; with
+    ``at``, those of ``MotionRefiner.frame`` at that frame (the last layer's directions stop there:
+    ``at + 1`` and ``frames - at`` steps)."""
     directions = 2 if gru.bidirectional else 1
     total, inputs = 0, gru.input_size
-    for _ in range(gru.num_layers):
-        total += directions * 2 * 3 * gru.hidden_size * (inputs + gru.hidden_size)
+    for layer in range(gru.num_layers):
+        steps = directions * frames
+        if at is not None and layer == gru.num_layers - 1:
+            steps = at + 1 + (frames - at if gru.bidirectional else 0)
+        total += steps * 2 * 3 * gru.hidden_size * (inputs + gru.hidden_size)
         inputs = directions * gru.hidden_size
-    return frames * total
+    return total
 
 
 def precision_of(path: str) -> str:
@@ -114,20 +119,21 @@ def _figures(batch, seconds, window_flops, path, device, interleaved: dict) -> d
 
 
 def end_to_end(
-    models, refiner, window_flops, frames: int, repeats: int, device, count: int
+    models, refiner, window_flops, frames: int, at: int, repeats: int, device, count: int
 ) -> dict:
-    """Batch 1 on ``count`` threads: the predictor, then the MRN over the stream's frames (one
-    output frame), with the reference's float32 call (on its own 2 threads) in the same rotation."""
+    """Batch 1 on ``count`` threads: the predictor, then the MRN's output frame ``at`` of the
+    stream's ``frames`` (``MotionRefiner.frame``, as the stream's step refines), with the
+    reference's float32 call (on its own 2 threads) in the same rotation."""
     from mmar.bench.reference import THREADS, TOKENS, WIDTH, encoder
 
     one = torch.randn(1, 20, 3, 18, device=device)
     sequence = torch.randn(1, frames, 22, 6, device=device)
-    mrn_flops = flops(refiner, sequence) + gru_flops(refiner.gru, frames)
+    mrn_flops = flops(refiner.frame, sequence, at) + gru_flops(refiner.gru, frames, at)
 
     def step(model) -> None:
         with threads(count):
             model(one)
-            refiner(sequence)
+            refiner.frame(sequence, at)
 
     def reference_call(model, tokens) -> None:
         with threads(THREADS):
@@ -139,7 +145,8 @@ def end_to_end(
     seconds = interleaved_seconds(calls, 2, 4 * repeats, device)
     reference = reference_figures(str(device))["fp32"]["windows_per_second"]
     interleaved = REFERENCE_BATCH / seconds.pop("reference_fp32")
-    result = {"threads": count, "refiner_frames": frames, "refiner_flops": mrn_flops,
+    result = {"threads": count, "refiner_frames": frames, "refined_frame": at,
+              "refiner_flops": mrn_flops,
               "reference_fp32_windows_per_second_interleaved": interleaved}  # fmt: skip
     for path, spent in seconds.items():
         result[path] = {

@@ -79,8 +79,9 @@ def _step_flops(model, poses, lookahead: int) -> int:
     counted = flops(stream.step, poses.rotation[t], poses.position[t], poses.observed[t])
     if model.refiner is None:
         return counted
-    frames = 1 if model.causal else len(stream._pending)
-    return counted + gru_flops(model.refiner.gru, frames)
+    if model.causal:
+        return counted + gru_flops(model.refiner.gru, 1)
+    return counted + gru_flops(model.refiner.gru, len(stream._pending), stream.context)
 
 
 def _difference_mm(streamed: dict[int, np.ndarray], whole) -> dict[str, float]:

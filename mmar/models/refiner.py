@@ -10,18 +10,23 @@ begins from the decoded motion rather than from noise.
 network (1.85 M parameters) and 512 for the unidirectional one. ``bidirectional=False`` is the
 ``causal_gru`` ablation: each output frame then depends only on the frames up to it, and
 :meth:`MotionRefiner.step` runs it one frame at a time (live streaming) with the same result as
-the full pass.
+the full pass. :meth:`MotionRefiner.frame` refines one frame of a window (a bidirectional
+stream's step) with the last layer run only as far as that frame's output reads.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.func import functional_call
 
 from mmar.layout import ROT6D
 
 OUTPUT_GAIN = 0.01  # xavier gain of the output Linear: the correction starts small
+GRU_TENSORS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
 
 
 @dataclass
@@ -92,6 +97,61 @@ class MotionRefiner(nn.Module):
         self._check(theta, frame_dims=2)
         out, _ = self.gru(theta.flatten(2))
         return theta + self.head(out).unflatten(-1, theta.shape[-2:])
+
+    def frame(self, theta: Tensor, index: int) -> Tensor:
+        """``forward(theta)[:, index]`` (``[B, 22, 6]``) with less work, for a live stream.
+
+        The layers below the last run whole (each of their outputs reads every frame), but the
+        last layer's forward direction runs only over frames ``0..index`` and its backward one over
+        ``index..T-1``: at the released sizes and a 61-frame window refined at frame 50 that is 184
+        of the 244 GRU steps.
+        """
+        self._check(theta, frame_dims=2)
+        if not -theta.shape[1] <= index < theta.shape[1]:
+            raise IndexError(f"MotionRefiner.frame: index {index} of {theta.shape[1]} frames")
+        index %= theta.shape[1]
+        gru, last = self.gru, self.config.layers - 1
+        x = theta.flatten(2)
+        directions = ("", "_reverse") if gru.bidirectional else ("",)
+        if last:
+            below = self._view("below", gru.input_size, last, gru.bidirectional)
+            x, _ = functional_call(below, self._layers(range(last), directions), (x,))
+            x = F.dropout(x, gru.dropout, self.training)
+        top = self._view("top", x.shape[-1], 1, False)
+        out, _ = functional_call(top, self._layers([last], ("",)), (x[:, : index + 1],))
+        out = out[:, -1]
+        if gru.bidirectional:
+            backward, _ = functional_call(
+                top, self._layers([last], ("_reverse",)), (x[:, index:].flip(1),)
+            )
+            out = torch.cat([out, backward[:, -1]], dim=-1)
+        return theta[:, index] + self.head(out).unflatten(-1, theta.shape[-2:])
+
+    def _layers(self, layers, directions: tuple[str, ...]) -> dict[str, Tensor]:
+        """The GRU's tensors of ``layers`` in ``directions`` (``""`` forward, ``"_reverse"``
+        backward) named as a GRU of those alone names them (one direction: a forward GRU's)."""
+        return {
+            f"{name}_l{new}{d if len(directions) > 1 else ''}": getattr(
+                self.gru, f"{name}_l{old}{d}"
+            )
+            for new, old in enumerate(layers)
+            for d in directions
+            for name in GRU_TENSORS
+        }
+
+    def _view(self, key: str, inputs: int, layers: int, bidirectional: bool) -> nn.GRU:
+        """A weightless GRU of part of ``self.gru``'s layers, for ``functional_call`` (cached; not
+        a submodule: it holds no state)."""
+        views = self.__dict__.setdefault("_views", {})
+        if key not in views:
+            gru = self.gru
+            views[key] = nn.GRU(
+                inputs, gru.hidden_size, num_layers=layers, batch_first=True,
+                dropout=gru.dropout if layers > 1 else 0.0, bidirectional=bidirectional,
+                device="meta",
+            )  # fmt: skip
+        views[key].train(self.training)
+        return views[key]
 
     def step(self, frame: Tensor, state: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """One frame of the causal MRN: ``frame [B, 22, 6]`` and the GRU state (``None`` at the

@@ -50,6 +50,27 @@ def test_only_the_unidirectional_refiner_is_causal(bidirectional):
     assert not torch.allclose(before[:, 7:], after[:, 7:])
 
 
+@pytest.mark.parametrize(("layers", "bidirectional"), [(1, True), (2, True), (3, True), (2, False)])
+def test_one_frame_equals_that_frame_of_the_full_pass(layers, bidirectional):
+    model = refiner(layers=layers, bidirectional=bidirectional).eval()
+    torch.nn.init.normal_(model.head.weight)  # the correction large enough to see
+    theta = motion(frames=11).double()
+    model.double()
+    full = model(theta)
+    for index in (0, 4, 10, -1):
+        torch.testing.assert_close(model.frame(theta, index), full[:, index], rtol=0, atol=1e-12)
+    with pytest.raises(IndexError, match="index 11 of 11 frames"):
+        model.frame(theta, 11)
+    fresh = refiner(layers=layers, bidirectional=bidirectional)
+    assert model.state_dict().keys() == fresh.state_dict().keys()  # no new state
+
+
+def test_one_frame_trains_every_parameter_it_reads():
+    model = refiner().train()
+    model.frame(motion(), 3).sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+
+
 def test_streaming_steps_equal_the_full_pass():
     model = refiner(bidirectional=False).eval()
     torch.nn.init.normal_(model.head.weight)
