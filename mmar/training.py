@@ -22,6 +22,7 @@ from lightning.pytorch.callbacks import (
     TQDMProgressBar,
 )
 
+from mmar.allocator import retain_freed_memory
 from mmar.autoprecision import resolve as resolve_precision
 from mmar.data.resumable import rng_state
 from mmar.preemption import Preemption
@@ -171,6 +172,7 @@ def fit_stage(
     """Fit, resuming from ``resume`` (:func:`resume_point`) if an earlier run was interrupted."""
     if resume is not None:
         log.info("stage %s: resuming from %s", entry.name, resume.resolve().name)
+    retain_freed_memory()  # large activations reused, not page-faulted in every step
     # Lightning's DDP re-seeds every process as it sets up (reset_seed); the fit must go on
     # from the random streams as they are now, as it does on one process (Stage.setup).
     module.streams_at_fit = rng_state()

@@ -9,6 +9,7 @@ precision (float32, and bf16 autocast: the release trains MAN in mixed precision
 ``--steps`` timed steps after ``--warmup``, windows/s (the MRN: clips/s and frames/s), and the
 achieved GFLOP/s of forward + backward against the reference workload in the same precision.
 
+The process keeps freed memory for reuse as training does (:mod:`mmar.allocator`).
 FLOPs are counted on one step by ``torch.utils.flop_counter`` (backward included); the GRU's fused
 kernel is invisible to it, so its products are added from its sizes, backward as twice forward.
 """
@@ -129,7 +130,10 @@ def throughput(stage: str, batch_size: int, precision: str, warmup: int, steps: 
 
 
 def run(args: argparse.Namespace) -> dict:
+    from mmar.allocator import retain_freed_memory
+
     torch.set_num_threads(args.threads)
+    retained = retain_freed_memory()  # as training does (mmar.training.fit_stage)
     results = {}
     for stage in args.stages:
         for batch in args.batches:
@@ -141,6 +145,7 @@ def run(args: argparse.Namespace) -> dict:
                 )
     return {
         "device": args.device, "threads": args.threads, "warmup": args.warmup,
-        "steps": args.steps, "released_batch": RELEASED_BATCH, "steps_measured": results,
+        "steps": args.steps, "released_batch": RELEASED_BATCH, "retain_freed_memory": retained,
+        "steps_measured": results,
         **peak_rss_mb(),
     }  # fmt: skip
