@@ -122,6 +122,26 @@ def test_targets_say_which_bounds_are_met():
     assert checks["stream_p99_over_median/threads1/fp32"]["met"] is True
 
 
+def test_training_targets_take_the_faster_precision(monkeypatch, stub_reference):
+    from mmar.bench import training
+
+    monkeypatch.setattr(training, "reference_figures", lambda device="cpu": STUB_REFERENCE)
+    measured = {
+        "generator/batch64/fp32": {"windows_per_second": 30.0, "efficiency": 0.95},
+        "generator/batch64/bf16": {"windows_per_second": 50.0, "efficiency": 0.5},
+        "refiner/batch1/fp32": {"windows_per_second": 2.0, "efficiency": 0.95},
+        "refiner/batch1/bf16": {"windows_per_second": 1.0, "efficiency": 0.99},
+    }
+    checks = training.targets(measured, "cpu")
+    assert checks["efficiency/generator/batch64"] == {"precision": "bf16", "value": 0.5,
+                                                      "met": False}  # fmt: skip
+    # bf16 at 0.5x the reference's float32 windows/s: 2.38x the release's 0.21x
+    assert checks["bf16_over_release/generator/batch64"]["value"] == pytest.approx(0.5 / 0.21)
+    assert checks["bf16_over_release/generator/batch64"]["met"] is True
+    assert checks["efficiency/refiner/batch1"]["precision"] == "fp32"
+    assert "bf16_over_release/refiner/batch1" not in checks  # fp32 chosen, and no release figure
+
+
 def test_every_record_carries_the_reference(monkeypatch, tmp_path, stub_reference):
     module = types.ModuleType("fake_bench", "A stub benchmark.")
     module.add_arguments = lambda parser: None

@@ -21,11 +21,16 @@ import argparse
 import torch
 from hydra.utils import instantiate
 
-from mmar.bench import efficiency, peak_rss_mb
+from mmar.bench import efficiency, peak_rss_mb, reference_figures
 from mmar.bench.measure import flops, median_seconds
 
 STAGES = ("tokenizer", "generator", "refiner")
 RELEASED_BATCH = {"tokenizer": 512, "generator": 512, "refiner": 1}
+# Issue 18's bounds: efficiency in the chosen (faster) precision, and, where bf16 is the faster,
+# windows/s at least twice the release's, as ratios to the reference's float32 windows/s (the
+# release's VQ-VAE and VAR steps on the AMX Xeon the issue measured: 0.39x and 0.21x).
+TARGETS = {"efficiency": 0.9, "release_vs_reference_fp32": {"tokenizer": 0.39, "generator": 0.21},
+           "bf16_over_release": 2.0}  # fmt: skip
 CLIP_FRAMES = 500  # the MRN's training clip (mmar.stages.refiner.RefinerSection)
 
 
@@ -129,6 +134,30 @@ def throughput(stage: str, batch_size: int, precision: str, warmup: int, steps: 
     return result
 
 
+def targets(measured: dict, device) -> dict:
+    """Per stage and batch: the chosen precision (the faster measured), its efficiency, and where
+    it is bf16 its windows/s over the release's (both through the reference's float32 windows/s)."""
+    reference = reference_figures(str(device))["fp32"]["windows_per_second"]
+    groups: dict[str, dict[str, dict]] = {}
+    for key, figures in measured.items():
+        stage_batch, _, precision = key.rpartition("/")
+        groups.setdefault(stage_batch, {})[precision] = figures
+    checks = {}
+    for stage_batch, runs in groups.items():
+        chosen = max(runs, key=lambda p: runs[p]["windows_per_second"])
+        value = runs[chosen]["efficiency"]
+        checks[f"efficiency/{stage_batch}"] = {
+            "precision": chosen, "value": value, "met": value >= TARGETS["efficiency"]
+        }  # fmt: skip
+        release = TARGETS["release_vs_reference_fp32"].get(stage_batch.split("/")[0])
+        if chosen == "bf16" and release is not None:
+            ratio = runs[chosen]["windows_per_second"] / reference / release
+            checks[f"bf16_over_release/{stage_batch}"] = {
+                "value": ratio, "met": ratio >= TARGETS["bf16_over_release"]
+            }  # fmt: skip
+    return checks
+
+
 def run(args: argparse.Namespace) -> dict:
     from mmar.allocator import retain_freed_memory
 
@@ -143,9 +172,11 @@ def run(args: argparse.Namespace) -> dict:
                 results[key] = throughput(
                     stage, size, precision, args.warmup, args.steps, args.device
                 )
-    return {
+    record = {
         "device": args.device, "threads": args.threads, "warmup": args.warmup,
         "steps": args.steps, "released_batch": RELEASED_BATCH, "retain_freed_memory": retained,
         "steps_measured": results,
         **peak_rss_mb(),
     }  # fmt: skip
+    checks = targets(results, args.device)
+    return {**record, "targets": checks, "ok": all(c["met"] for c in checks.values())}

@@ -37,15 +37,20 @@ def check(precision: str) -> str:
     return precision
 
 
-@functools.cache
-def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+def cpuinfo(field: str) -> str:
+    """The first CPU's ``field`` in Linux ``/proc/cpuinfo`` (empty elsewhere)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return frozenset()
-    line = next((row for row in text.splitlines() if row.startswith("flags")), "")
-    return frozenset(line.partition(":")[2].split())
+        return ""
+    line = next((row for row in text.splitlines() if row.split(":")[0].strip() == field), "")
+    return line.partition(":")[2].strip()
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+    return frozenset(cpuinfo("flags").split())
 
 
 def has_bf16_units(device: torch.device) -> bool:
