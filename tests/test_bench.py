@@ -106,6 +106,32 @@ def test_online_section_reports_every_path(stub_reference):
         )
 
 
+def test_weight_bytes_count_man_once_per_scale_in_each_paths_precision(monkeypatch):
+    base = tiny_predictor()
+    man, tokenizer = base.man, base.tokenizer
+    models = online.predictors(tokenizer, man, base.decoding.as_dict(), online.PATHS)
+    scales = len(man.config.scales)
+
+    def fp32_bytes(*modules):
+        return 4 * sum(t.numel() for m in modules for t in [*m.parameters(), *m.buffers()])
+
+    decoder = fp32_bytes(tokenizer.tracker_proj, tokenizer.decoder, tokenizer.head)
+    exact = online.weight_bytes_per_window(models["exact"])
+    per_scale = fp32_bytes(man.blocks, man.head_norm, man.head)
+    assert exact == scales * per_scale + decoder + fp32_bytes(man.sac)
+    fast = {p: online.weight_bytes_per_window(models[p]) for p in ("fp32", "bf16", "int8")}
+    # the fast path drops the per-scale modulation; bf16 halves the bytes, int8 MAN's again
+    assert fast["fp32"] < exact and fast["int8"] < fast["bf16"] < 0.6 * fast["fp32"]
+    monkeypatch.setattr(online, "read_bandwidth", lambda device: 1e9)
+    figures = online.bandwidth(models, {p: {"frames_per_second": 10.0} for p in models}, "cpu")
+    assert figures["exact"]["bandwidth_fraction"] == pytest.approx(10 * exact / 1e9)
+    assert figures["bf16"]["frames_per_second_at_bandwidth"] == pytest.approx(1e9 / fast["bf16"])
+
+
+def test_read_bandwidth_is_a_positive_rate():
+    assert measure.read_bandwidth(repeats=1) > 0
+
+
 def test_targets_say_which_bounds_are_met():
     section = {
         "throughput": {"64": {"fp32": {"efficiency": 0.9, "efficiency_interleaved": 1.1},

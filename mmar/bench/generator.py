@@ -141,6 +141,8 @@ def online_section(tokenizer, man, refiner, args, device) -> dict:
                 for n in args.stream_threads
             },
         }  # fmt: skip
+        if "1" in result["throughput"]:
+            result["bandwidth_batch1"] = online.bandwidth(models, result["throughput"]["1"], device)
     if args.stream_seconds > 0:
         result["stream"] = {
             f"threads{n}": online.stream_latency(models, refiner, args.stream_seconds, n)

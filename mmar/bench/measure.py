@@ -91,3 +91,32 @@ def interleaved_seconds(
         for name, fn in fns.items():
             times[name] += call_seconds(fn, 0, 1, device)
     return {name: statistics.median(t) for name, t in times.items()}
+
+
+READ_BYTES = 512 * 2**20  # well past any CPU's last-level cache
+
+
+def read_bandwidth(device="cpu", count: int | None = None, repeats: int = 7) -> float:
+    """Bytes/s this device streams from memory: the median of summing a 512 MiB float32 tensor
+    (a read with next to no arithmetic), on ``count`` threads (default: the current count)."""
+    data = torch.ones(READ_BYTES // 4, device=device)
+    with threads(count or torch.get_num_threads()):
+        seconds = median_seconds(data.sum, 2, repeats, device)
+    return READ_BYTES / seconds
+
+
+def stored_bytes(*modules: torch.nn.Module) -> int:
+    """Bytes of the tensors the modules hold (parameters, buffers, fbgemm's packed int8 weights):
+    what a call that uses each once reads from memory when none of it is in cache."""
+    total, seen = 0, set()
+    for module in modules:
+        for m in module.modules():
+            tensors = [*m.parameters(recurse=False), *m.buffers(recurse=False)]
+            packed = getattr(m, "_packed_params", None)
+            if packed is not None and hasattr(packed, "_weight_bias"):
+                tensors += [t for t in packed._weight_bias() if t is not None]
+            for t in tensors:
+                if id(t) not in seen:
+                    seen.add(id(t))
+                    total += t.numel() * t.element_size()
+    return total

@@ -6,8 +6,10 @@ and batch: the predictor (SAC + MAN + decoder) timed with the paths' calls in tu
 load on a shared machine falls on all of them alike), at the reference's batch with the reference
 workload in the same rotation. At batch 1 also end to end as a live stream runs it, on 1 and on 2
 threads (on shared cores one thread is often the faster: no thread waits for the other at each
-of the ~150 small products of a window): the predictor, then the released bidirectional MRN over
-the stream's ``context + 1 + lookahead`` frames, the reference (2 threads) in the rotation; and the
+of the ~150 small products of a window): the predictor, then the released bidirectional MRN's
+output frame of the stream's ``context + 1 + lookahead`` frames (``MotionRefiner.frame``, as the
+stream refines), the reference (2 threads) in the rotation; batch 1 against the memory's read
+bandwidth (:func:`bandwidth`: a window reads every MAN weight once per scale); and the
 latency of ``Reconstructor.stream().step`` (features, predictor, MRN, FK) over a synthetic take,
 the paths' streams fed frame by frame in turn.
 
@@ -25,7 +27,7 @@ import torch
 from torch import nn
 
 from mmar.bench import efficiency, reference_figures
-from mmar.bench.measure import flops, interleaved_seconds, threads
+from mmar.bench.measure import flops, interleaved_seconds, read_bandwidth, stored_bytes, threads
 from mmar.bench.reference import BATCH as REFERENCE_BATCH
 from mmar.models.motionmar import MotionMARPredictor
 
@@ -94,6 +96,45 @@ def throughput(models, window_flops, batches, repeats: int, device) -> dict:
             path: _figures(batch, seconds[path], window_flops[path], path, device, interleaved)
             for path in models
         }
+    return result
+
+
+def weight_bytes_per_window(predictor: MotionMARPredictor) -> int:
+    """The weight bytes one window reads at the least: MAN's blocks and head once per generated
+    scale (each scale runs them all; the exact path recomputes the blocks' modulation too), the
+    fast path's stacked modulation and SAC once, and the decoder's parts once."""
+    from mmar.models.fast import DECODER_PARTS
+
+    man, fast = predictor.man, predictor.fast
+    if fast is None:
+        per_scale, once, decoder = (
+            (man.blocks, man.head_norm, man.head),
+            (man.sac,),
+            predictor.tokenizer,
+        )
+    else:
+        engine = fast.engine(man)
+        per_scale, once = (engine.layers, engine.head), (engine.ada, engine.sac)
+        decoder = fast.decoder(predictor.tokenizer)
+    parts = [getattr(decoder, p) for p in DECODER_PARTS if getattr(decoder, p) is not None]
+    return len(man._steps()) * stored_bytes(*per_scale) + stored_bytes(*once, *parts)
+
+
+def bandwidth(models, batch1: dict, device) -> dict:
+    """Batch 1 against the memory's limit: a window reads every weight of MAN once per scale, too
+    many bytes for any cache, so bytes/s, not FLOP/s, bound it. Per path: the weight bytes per
+    window, the rate its measured frames/s read them at, and that rate's fraction of the read
+    bandwidth measured here (:func:`mmar.bench.measure.read_bandwidth`, same threads)."""
+    read = read_bandwidth(device)
+    result = {"read_gb_per_second": read / 1e9}
+    for path, predictor in models.items():
+        weights = weight_bytes_per_window(predictor)
+        rate = weights * batch1[path]["frames_per_second"]
+        result[path] = {
+            "weight_bytes_per_window": weights, "weight_gb_per_second": rate / 1e9,
+            "bandwidth_fraction": rate / read,
+            "frames_per_second_at_bandwidth": read / weights,
+        }  # fmt: skip
     return result
 
 

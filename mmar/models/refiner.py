@@ -110,6 +110,8 @@ class MotionRefiner(nn.Module):
         if not -theta.shape[1] <= index < theta.shape[1]:
             raise IndexError(f"MotionRefiner.frame: index {index} of {theta.shape[1]} frames")
         index %= theta.shape[1]
+        if theta.device.type != "cpu":  # cuDNN wants the GRU's own flat weights: the whole pass
+            return self(theta)[:, index]
         gru, last = self.gru, self.config.layers - 1
         x = theta.flatten(2)
         directions = ("", "_reverse") if gru.bidirectional else ("",)
