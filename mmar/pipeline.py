@@ -92,6 +92,8 @@ def stage_config(name: str, cfg: DictConfig) -> tuple[dict, dict, dict]:
     section = {**OmegaConf.to_container(cfg[spec.config_name(name)], resolve=True), **spec.fixed}
     fit = section.pop("fit")
     schedule = {k: v for k, v in fit.items() if k not in CADENCE}
+    if not schedule.get("compile"):  # keys from before the option stay what they were
+        schedule.pop("compile", None)
     precision = stage_precision(cfg.trainer, fit)
     hashed = {"stage": section, "fit": schedule, "seed": cfg.seed, "precision": precision}
     if cfg.get("callbacks"):  # a callback may change what is trained (early stopping, ...)
@@ -148,6 +150,8 @@ def train_stage(
     fit = stage_config(name, cfg)[1]
     L.seed_everything(cfg.seed, workers=True)
     module = stage_module(name, spec, cfg, store, runs, entry)
+    if fit.get("compile"):
+        module.export().compile()  # in place: the state dict keeps its keys
     trainer = make_trainer(entry, cfg.trainer, fit, list(loggers), stage_callbacks(cfg), progress)
     fit_stage(module, datamodule(module, spec, store, cfg, fit), entry, trainer, resume)
     return module
@@ -288,6 +292,11 @@ def _check_config(cfg: DictConfig) -> Family:
             f"the config has sections {foreign}, which are not {family.name}'s (its stages: "
             f"{list(family.stages)}): an override or group (recipe, ablation) of another family"
         )
+    for name in cfg.stages:
+        section = cfg[family.stages[name].config_name(name)]
+        refusal = get_class(section["_target_"]).not_compilable
+        if section.fit.get("compile") and refusal:
+            raise ValueError(f"{name}.fit.compile: {refusal}")
     from mmar.eval.sampling import check_samples
 
     check_samples(cfg.eval.get("samples", 1))  # before any training, not after it
@@ -380,6 +389,11 @@ def evaluated_run(cfg: DictConfig, family: Family, ranks: Ranks, loggers, starte
 
     predictor, refiner = evaluated_models(cfg, runs)
     e = cfg.eval
+    for name in cfg.stages:
+        section = cfg[family.stages[name].config_name(name)]
+        refusal = get_class(section["_target_"]).not_compilable
+        if section.fit.get("compile") and refusal:
+            raise ValueError(f"{name}.fit.compile: {refusal}")
     from mmar.eval.sampling import check_samples
 
     draws = check_samples(e.samples)  # N draws beside the published evaluation (checked above)

@@ -304,6 +304,32 @@ def test_the_tokenizer_trains_in_float32_under_a_mixed_precision_trainer():
     assert stage_config("refiner", gpu)[2]["precision"] == "16-mixed"
 
 
+def test_a_compiled_stage_trains_under_its_own_key(tmp_path):
+    """``fit.compile``: the stage trains and validates compiled, under a key of its own; an eager
+    stage's key hashes no ``compile`` (keys from before the option stay valid)."""
+    from mmar.pipeline import stage_config
+
+    stages = [*TINY, "stages=[tokenizer,generator]", *job_overrides(tmp_path)]
+    eager = compose("train", stages)
+    assert "compile" not in stage_config("generator", eager)[2]["fit"]
+    from torch._dynamo.utils import counters
+
+    first = run(eager)
+    counters.clear()
+    compiled = run(compose("train", [*stages, "generator.fit.compile=true"]))
+    assert counters["stats"]["unique_graphs"] >= 1  # MAN's forward went through the compiler
+    assert compiled["status"] == "ok" and compiled["stages"]["tokenizer"]["cached"]
+    assert compiled["stages"]["generator"]["key"] != first["stages"]["generator"]["key"]
+    assert not compiled["stages"]["generator"]["cached"]
+    assert all(math.isfinite(compiled["metrics"][m]) for m in ("mpjpe", "mpjre"))
+    with pytest.raises(Exception, match=r"generator\.fit\.compile"):
+        compose("train", ["generator.fit.compile=sometimes"])
+    from mmar.pipeline import check_config
+
+    with pytest.raises(ValueError, match=r"tokenizer\.fit\.compile: only MAN's stage"):
+        check_config(compose("train", ["tokenizer.fit.compile=true"]))
+
+
 def test_evaluation_runs_where_the_trainer_runs_unless_told():
     import torch
 

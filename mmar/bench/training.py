@@ -9,7 +9,8 @@ precision (float32, and bf16 autocast: the release trains MAN in mixed precision
 ``--steps`` timed steps after ``--warmup``, windows/s (the MRN: clips/s and frames/s), and the
 achieved GFLOP/s of forward + backward against the reference workload in the same precision.
 
-The process keeps freed memory for reuse as training does (:mod:`mmar.allocator`).
+The process keeps freed memory for reuse as training does (:mod:`mmar.allocator`); with
+``--compile`` every network is compiled as ``fit.compile`` does (its warm-up steps compile).
 FLOPs are counted on one step by ``torch.utils.flop_counter`` (backward included); the GRU's fused
 kernel is invisible to it, so its products are added from its sizes, backward as twice forward.
 """
@@ -46,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed steps (median)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="each stage's network compiled as fit.compile does (the warm-up steps compile)",
+    )  # fmt: skip
 
 
 def dataset() -> dict:
@@ -106,10 +111,15 @@ def gru_training_flops(module, batch: dict) -> int:
     return 3 * clips * gru_flops(model.gru, frames)
 
 
-def throughput(stage: str, batch_size: int, precision: str, warmup: int, steps: int, device):
+def throughput(
+    stage: str, batch_size: int, precision: str, warmup: int, steps: int, device,
+    compiled: bool = False,
+):  # fmt: skip
     from mmar.bench.reference import autocast
 
     module, loss = build(stage, device)
+    if compiled and module.not_compilable:
+        return {"batch": batch_size, "precision": precision, "skipped": module.not_compilable}
     optimizer = instantiate(module.config["optim"], _convert_="all")(module.parameter_groups())
     frames = CLIP_FRAMES if stage == "refiner" else module.window
     batch = random_batch(batch_size, frames, device)
@@ -121,8 +131,10 @@ def throughput(stage: str, batch_size: int, precision: str, warmup: int, steps: 
         value.backward()
         optimizer.step()
 
-    step_flops = flops(step) + gru_training_flops(module, batch)
-    seconds = median_seconds(step, warmup, steps, device)
+    step_flops = flops(step) + gru_training_flops(module, batch)  # eager: the counter sees aten
+    if compiled:
+        module.export().compile()  # as mmar.pipeline.train_stage does for fit.compile
+    seconds = median_seconds(step, max(warmup, 1 if compiled else 0), steps, device)
     result = {
         "batch": batch_size, "frames": frames, "precision": precision, "step_seconds": seconds,
         "windows_per_second": batch_size / seconds, "flops_per_step": step_flops,
@@ -140,6 +152,8 @@ def targets(measured: dict, device) -> dict:
     reference = reference_figures(str(device))["fp32"]["windows_per_second"]
     groups: dict[str, dict[str, dict]] = {}
     for key, figures in measured.items():
+        if "skipped" in figures:
+            continue
         stage_batch, _, precision = key.rpartition("/")
         groups.setdefault(stage_batch, {})[precision] = figures
     checks = {}
@@ -170,12 +184,12 @@ def run(args: argparse.Namespace) -> dict:
             for precision in args.precisions:
                 key = f"{stage}/batch{size}/{precision}"
                 results[key] = throughput(
-                    stage, size, precision, args.warmup, args.steps, args.device
+                    stage, size, precision, args.warmup, args.steps, args.device, args.compile
                 )
     record = {
         "device": args.device, "threads": args.threads, "warmup": args.warmup,
         "steps": args.steps, "released_batch": RELEASED_BATCH, "retain_freed_memory": retained,
-        "steps_measured": results,
+        "compiled": args.compile, "steps_measured": results,
         **peak_rss_mb(),
     }  # fmt: skip
     checks = targets(results, args.device)

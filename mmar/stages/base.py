@@ -63,6 +63,12 @@ class DatasetInfo:
 class Stage(L.LightningModule):
     Config: ClassVar[type]  # the section dataclass
     product: ClassVar[str] = "model"  # the attribute holding the trained network
+    # Whether fit.compile may compile the network (docs/speed.md: where it was measured to work
+    # and pay). None: it may; else why not.
+    not_compilable: ClassVar[str | None] = (
+        "only MAN's stage was measured compiled (1.13-1.18x); torch 2.13's CPU inductor aborts "
+        "in the tokenizer's backward (free(): invalid next size) and a GRU gains nothing"
+    )
 
     def __init__(self, config: Mapping[str, Any] | None, dataset: DatasetInfo | Mapping):
         super().__init__()

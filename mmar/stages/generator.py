@@ -101,6 +101,7 @@ def weigh_scales(per_position: Tensor, scales: tuple[int, ...], weighting: str) 
 class GeneratorStage(Stage):
     Config = GeneratorSection
     product = "man"
+    not_compilable = None  # fit.compile: teacher forcing through MAN's forward
 
     def __init__(
         self, config: dict | None, dataset: DatasetInfo | dict, tokenizer: MotionTokenizer

@@ -98,6 +98,30 @@ def test_every_man_parameter_learns_and_the_tokenizer_gets_no_gradient(
     assert set(terms) >= {f"{kind}/{t}" for t in scales}
 
 
+def test_a_compiled_man_trains_to_the_eager_losses(store, data, tokenizer_paths):
+    """``fit.compile``: ``nn.Module.compile`` of MAN in place keeps its state dict and, without
+    dropout (inductor draws its own masks), trains as the eager MAN does, to rounding."""
+    no_dropout = {"cond_dropout": 0.0, "drop_path": 0.0}
+    eager, compiled = (make_stage(data, tokenizer_paths, model=no_dropout) for _ in range(2))
+    compiled.man.load_state_dict(eager.man.state_dict())
+    compiled.man.compile()
+    assert compiled.man.state_dict().keys() == eager.man.state_dict().keys()
+    batch = window_batch(store, size=8)
+    losses = {}
+    for name, stage in (("eager", eager), ("compiled", compiled)):
+        stage.train()
+        optimizer = torch.optim.AdamW(stage.man.parameters(), lr=1e-3)
+        losses[name] = []
+        for _ in range(3):
+            loss = stage.loss_terms(batch)[0]
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses[name].append(loss.item())
+    assert losses["eager"][0] > losses["eager"][-1]  # it learns
+    assert losses["compiled"] == pytest.approx(losses["eager"], rel=1e-4)
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_fit_updates_man_only_and_follows_the_schedule(variant, store, data, tokenizer_paths):
     stage = make_stage(data, tokenizer_paths, variant, schedule={"warmup_epochs": 1})
