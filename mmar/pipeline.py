@@ -389,11 +389,6 @@ def evaluated_run(cfg: DictConfig, family: Family, ranks: Ranks, loggers, starte
 
     predictor, refiner = evaluated_models(cfg, runs)
     e = cfg.eval
-    for name in cfg.stages:
-        section = cfg[family.stages[name].config_name(name)]
-        refusal = get_class(section["_target_"]).not_compilable
-        if section.fit.get("compile") and refusal:
-            raise ValueError(f"{name}.fit.compile: {refusal}")
     from mmar.eval.sampling import check_samples
 
     draws = check_samples(e.samples)  # N draws beside the published evaluation (checked above)
