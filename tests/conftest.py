@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -59,6 +60,13 @@ def _deterministic(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb"))
 
+
+# torch.compile's CPU backend (inductor) builds C++: where no compiler is installed, fit.compile
+# cannot run and its tests are skipped.
+needs_cxx = pytest.mark.skipif(
+    shutil.which(os.environ.get("CXX", "g++")) is None,
+    reason="torch.compile's CPU backend needs a C++ compiler",
+)
 
 # The TMT tokenizer's model section at test size (width 32, one layer each way, 16 codes of 8).
 TINY_TOKENIZER = dict(width=32, heads=2, enc_layers=1, dec_layers=1, code_dim=8, codebook_size=16)

@@ -21,7 +21,7 @@ from mmar.eval.baselines import MeanPosePredictor
 from mmar.eval.evaluate import Evaluator
 from mmar.pipeline import run
 from mmar.results import load_records
-from tests.conftest import REPO, TINY, TINY_STAGES, job_overrides
+from tests.conftest import REPO, TINY, TINY_STAGES, job_overrides, needs_cxx
 
 
 def records(tmp_path: Path) -> list[dict]:
@@ -304,6 +304,7 @@ def test_the_tokenizer_trains_in_float32_under_a_mixed_precision_trainer():
     assert stage_config("refiner", gpu)[2]["precision"] == "16-mixed"
 
 
+@needs_cxx
 def test_a_compiled_stage_trains_under_its_own_key(tmp_path):
     """``fit.compile``: the stage trains and validates compiled, under a key of its own; an eager
     stage's key hashes no ``compile`` (keys from before the option stay valid)."""

@@ -22,7 +22,7 @@ from mmar.models.motionmar import MotionMARPredictor, shared_with
 from mmar.stages.config import WarmupHoldDecayFactor
 from mmar.stages.generator import GeneratorLoss, GeneratorStage, scale_means, weigh_scales
 from mmar.stages.tokenizer import TokenizerStage
-from tests.conftest import TINY_TOKENIZER
+from tests.conftest import TINY_TOKENIZER, needs_cxx
 from tests.stages.conftest import quiet_trainer
 
 TINY_MAN = dict(depth=2, width=32, heads=4)
@@ -98,6 +98,7 @@ def test_every_man_parameter_learns_and_the_tokenizer_gets_no_gradient(
     assert set(terms) >= {f"{kind}/{t}" for t in scales}
 
 
+@needs_cxx
 def test_a_compiled_man_trains_to_the_eager_losses(store, data, tokenizer_paths):
     """``fit.compile``: ``nn.Module.compile`` of MAN in place keeps its state dict and, without
     dropout (inductor draws its own masks), trains as the eager MAN does, to rounding."""
