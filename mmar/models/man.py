@@ -24,6 +24,7 @@ release's setting), ``g = 0`` the unconditional one.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from typing import Protocol
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from mmar.layout import TRACKER_DIM
 from mmar.models.control import Control, SACConfig, ScaleAwareControl
@@ -134,6 +136,21 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale) + shift
 
 
+def attention_kernel(q: Tensor) -> contextlib.AbstractContextManager:
+    """The math kernel for a reduced-precision CPU training step, else torch's choice.
+
+    At MAN's 35 tokens torch's CPU flash kernel is a poor backward in bf16: 55 against 15 ms a
+    layer at batch 64 (the math kernel; 6 against 9 ms forward), 19% of a bf16 step. Both
+    compute the scores and the softmax in float32. float32 keeps torch's choice, so float32
+    training is bitwise as before."""
+    if q.requires_grad and q.device.type == "cpu":
+        # Under autocast the normalised q and k are float32; the kernel runs in autocast's dtype.
+        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else q.dtype
+        if dtype in (torch.bfloat16, torch.float16):
+            return sdpa_kernel(SDPBackend.MATH)
+    return contextlib.nullcontext()
+
+
 class LayerCache:
     """Keys and values ``[B, H, n, D]`` of the positions one attention layer has already seen."""
 
@@ -171,7 +188,8 @@ class Attention(nn.Module):
         q, k = F.normalize(q, dim=-1) * temperature, F.normalize(k, dim=-1)
         if cache is not None:
             k, v = cache.extend(k, v)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=1.0)
+        with attention_kernel(q):
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=1.0)
         return self.proj(out.transpose(1, 2).reshape(batch, n, width))
 
 

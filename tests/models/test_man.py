@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import pytest
 import torch
 
+import mmar.models.man as man_module
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
 
@@ -175,6 +177,40 @@ def test_every_parameter_gets_a_gradient(variant):
     out.square().mean().backward()
     missing = [n for n, p in man.named_parameters() if p.grad is None or not p.grad.any()]
     assert not missing
+
+
+def bf16_gradients(man) -> dict[str, torch.Tensor]:
+    c = man.config
+    torch.manual_seed(0)
+    inputs = torch.randn(2, c.length - c.num_start, c.code_dim)
+    man.zero_grad(set_to_none=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = man(trackers(), inputs)
+    out.float().square().mean().backward()
+    return {n: p.grad.clone() for n, p in man.named_parameters()}
+
+
+def test_bf16_cpu_training_attends_with_the_math_kernel_to_the_same_gradients(monkeypatch):
+    # attention_kernel: the CPU flash kernel's bf16 backward is slow; the math kernel must give
+    # the same gradients (both score in float32; the margin is bf16 rounding of the outputs).
+    man = make_man(cond_dropout=0.0, drop_path=0.0).train()
+    flash_enabled = []
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+
+    def spy(*args, **kwargs):
+        flash_enabled.append(torch.backends.cuda.flash_sdp_enabled())
+        return sdpa(*args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
+    math_grads = bf16_gradients(man)
+    assert flash_enabled == [False] * man.config.depth
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        man(trackers(), torch.randn(2, man.config.length - man.config.num_start, 8))
+    assert flash_enabled[-man.config.depth :] == [True] * man.config.depth  # inference: torch's
+    monkeypatch.setattr(man_module, "attention_kernel", lambda q: contextlib.nullcontext())
+    flash_grads = bf16_gradients(man)
+    for name, grad in flash_grads.items():
+        assert (math_grads[name] - grad).norm() <= 2e-2 * grad.norm() + 1e-12, name
 
 
 def test_init_follows_the_release():
