@@ -12,6 +12,10 @@ a fault (batch 256: 0 faults a step from the third on, against 18-830 thousand).
 its peak memory until it exits (7.4 against 6.3-6.4 GB at batch 256), the usual price of a training
 process.
 
+Inference in batches has the same pattern (a batch-64 window allocates its 73 MB KV cache afresh,
+then the products' outputs), so the ``mmar`` commands that run models do this too
+(:data:`mmar.cli.RETAINS_MEMORY`); a library caller decides for its own process.
+
 Other C libraries (musl, macOS, Windows) have their own allocators; there this does nothing.
 """
 
@@ -39,6 +43,11 @@ def retain_freed_memory() -> bool:
     return _applied
 
 
+def retaining() -> bool:
+    """Whether this process keeps freed memory (:func:`retain_freed_memory` ran and applied)."""
+    return bool(_applied)
+
+
 def _mallopt_glibc() -> bool:
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
@@ -48,8 +57,10 @@ def _mallopt_glibc() -> bool:
             libc.mallopt(M_TRIM_THRESHOLD, NEVER_TRIM)
         )
     except (OSError, AttributeError) as error:
-        log.warning("could not tune glibc's allocator (%s); training runs with its defaults", error)
+        log.warning(
+            "could not tune glibc's allocator (%s); the process runs with its defaults", error
+        )
         return False
     if not applied:
-        log.warning("glibc's mallopt refused the settings; training runs with its defaults")
+        log.warning("glibc's mallopt refused the settings; the process runs with its defaults")
     return applied

@@ -29,6 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "Import the release's published S1/S2/S3 weights as stages",
     ),
 }
+# The commands that run models in batches keep freed memory for reuse (mmar.allocator), as
+# training does: otherwise glibc page-faults every window's large caches in afresh (the bf16
+# fast path at batch 64: 106-110 against 112-137 frames/s, three process pairs).
+RETAINS_MEMORY = ("evaluate", "reconstruct", "bench")
 
 
 def _usage() -> str:
@@ -47,6 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"mmar: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    if name in RETAINS_MEMORY:
+        from mmar.allocator import retain_freed_memory
+
+        retain_freed_memory()
     module = importlib.import_module(COMMANDS[name][0])
     try:
         return int(module.cli(rest) or 0)

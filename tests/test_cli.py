@@ -31,3 +31,12 @@ def test_a_config_that_does_not_compose_exits_2_in_one_message(argv, says, capsy
     err = capsys.readouterr().err
     assert err.startswith(f"mmar {argv[0]}: config error:") and says in err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_the_commands_that_run_models_keep_freed_memory(name, monkeypatch):
+    calls = []
+    monkeypatch.setattr("mmar.allocator.retain_freed_memory", lambda: calls.append(name))
+    with pytest.raises(SystemExit):
+        main([name, "--help"])
+    assert calls == ([name] if name in ("evaluate", "reconstruct", "bench") else [])

@@ -45,13 +45,14 @@ SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx
 
 
 def machine() -> dict:
+    from mmar.allocator import retaining
     from mmar.models.precision import cpu_flags, cpuinfo
 
     return {
         "python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform(),
         "cpu_model": cpuinfo("model name") or platform.processor(), "cpus": os.cpu_count(),
         "cpu_speed_flags": [f for f in SPEED_FLAGS if f in cpu_flags()],
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": torch.get_num_threads(), "retains_freed_memory": retaining(),
         "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
     }  # fmt: skip
 
