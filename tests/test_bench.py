@@ -168,6 +168,33 @@ def test_training_targets_take_the_faster_precision(monkeypatch, stub_reference)
     assert "bf16_over_release/refiner/batch1" not in checks  # fp32 chosen, and no release figure
 
 
+def test_training_targets_prefer_the_reference_timed_in_turn(monkeypatch, stub_reference):
+    from mmar.bench import training
+
+    monkeypatch.setattr(training, "reference_figures", lambda device="cpu": STUB_REFERENCE)
+    measured = {"tokenizer/batch64/bf16": {
+        "windows_per_second": 50.0, "efficiency": 0.5, "efficiency_interleaved": 0.95,
+        "reference_fp32_windows_per_second_interleaved": 50.0,
+    }}  # fmt: skip
+    checks = training.targets(measured, "cpu")
+    assert checks["efficiency/tokenizer/batch64"] == {"precision": "bf16", "value": 0.95,
+                                                      "met": True}  # fmt: skip
+    # 1.0x the float32 reference timed beside it (not 0.5x the one at the start): 1 / 0.39
+    value = checks["bf16_over_release/tokenizer/batch64"]["value"]
+    assert value == pytest.approx(1 / 0.39)
+
+
+def test_interleaved_efficiency_is_against_the_reference_call_in_the_same_precision(
+    stub_reference,
+):
+    figures = bench.efficiency(2e9, 10.0, "bf16")  # 20 GFLOP/s
+    # 64 reference windows of 1 GFLOP in 0.32 s: 200 GFLOP/s when timed in turn
+    timed = bench.interleaved(figures, {"reference_bf16": 0.32, "reference_fp32": 0.01})
+    assert timed["reference_gflops_per_second_interleaved"] == pytest.approx(200.0)
+    assert timed["efficiency_interleaved"] == pytest.approx(0.1)
+    assert bench.interleaved(figures, {"reference_fp32": 0.01}) == figures  # no bf16 call
+
+
 def test_every_record_carries_the_reference(monkeypatch, tmp_path, stub_reference):
     module = types.ModuleType("fake_bench", "A stub benchmark.")
     module.add_arguments = lambda parser: None

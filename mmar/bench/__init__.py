@@ -81,6 +81,23 @@ def efficiency(
     }
 
 
+def interleaved(figures: dict, seconds: dict[str, float], device="cpu") -> dict:
+    """:func:`efficiency`'s ``figures`` with the reference's GFLOP/s and the efficiency against it
+    where ``seconds`` (:func:`mmar.bench.measure.interleaved_seconds`) timed the reference's call
+    in the same precision in the same rotation (:func:`mmar.bench.reference.calls`): on a shared
+    machine the steadier ratio, so issue 18's bounds are checked on it."""
+    from mmar.bench.reference import BATCH
+
+    spent = seconds.get(f"reference_{figures['reference_precision']}")
+    if spent is None:
+        return figures
+    reference = BATCH * reference_figures(str(device))["flops_per_window"] / spent / 1e9
+    return {
+        **figures, "reference_gflops_per_second_interleaved": reference,
+        "efficiency_interleaved": figures["achieved_gflops_per_second"] / reference,
+    }  # fmt: skip
+
+
 def peak_rss_mb() -> dict[str, float]:
     """Peak resident memory of this process and of the largest child so far (Linux ru_maxrss is KiB)."""
     import resource

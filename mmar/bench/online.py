@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mmar.bench import efficiency, reference_figures
+from mmar.bench import efficiency, interleaved, reference_figures
 from mmar.bench.measure import flops, interleaved_seconds, read_bandwidth, stored_bytes, threads
 from mmar.bench.reference import BATCH as REFERENCE_BATCH
 from mmar.models.motionmar import MotionMARPredictor
@@ -72,29 +72,17 @@ def path_flops(tokenizer, man, decoding: dict, paths, one: torch.Tensor) -> dict
 
 def throughput(models, window_flops, batches, repeats: int, device) -> dict:
     """Output frames/s and efficiency per path and batch (see the module doc)."""
-    from mmar.bench.reference import PRECISIONS, TOKENS, WIDTH, encoder
+    from mmar.bench.reference import calls as reference_calls
 
-    reference = encoder(device)
-    tokens = torch.randn(REFERENCE_BATCH, TOKENS, WIDTH, device=device)
-    reference_flops = REFERENCE_BATCH * reference_figures(str(device))["flops_per_window"]
-    result = {}
+    reference, result = reference_calls(device), {}
     for batch in batches:
         trackers = torch.randn(batch, 20, 3, 18, device=device)
         calls = {path: partial(model, trackers) for path, model in models.items()}
         if batch == REFERENCE_BATCH:
-            for precision in PRECISIONS:
-                calls[f"reference_{precision}"] = partial(
-                    _reference_call, reference, tokens, precision, device
-                )
+            calls |= reference
         seconds = interleaved_seconds(calls, 1, repeats if batch > 1 else 4 * repeats, device)
-        interleaved = {
-            precision: reference_flops / seconds[f"reference_{precision}"] / 1e9
-            for precision in PRECISIONS
-            if f"reference_{precision}" in seconds
-        }
         result[str(batch)] = {
-            path: _figures(batch, seconds[path], window_flops[path], path, device, interleaved)
-            for path in models
+            path: _figures(batch, seconds, window_flops[path], path, device) for path in models
         }
     return result
 
@@ -138,25 +126,13 @@ def bandwidth(models, batch1: dict, device) -> dict:
     return result
 
 
-def _reference_call(model, tokens, precision: str, device) -> None:
-    from mmar.bench.reference import autocast
-
-    with autocast(precision, device):
-        model(tokens)
-
-
-def _figures(batch, seconds, window_flops, path, device, interleaved: dict) -> dict:
+def _figures(batch, seconds: dict, window_flops, path, device) -> dict:
+    spent = seconds[path]
     figures = {
-        "frames_per_second": batch / seconds, "ms_per_frame": 1e3 * seconds / batch,
-        **efficiency(window_flops, batch / seconds, precision_of(path), device),
+        "frames_per_second": batch / spent, "ms_per_frame": 1e3 * spent / batch,
+        **efficiency(window_flops, batch / spent, precision_of(path), device),
     }  # fmt: skip
-    against = figures["reference_precision"]
-    if against in interleaved:  # the reference timed in the same rotation: the steadier ratio
-        figures["reference_gflops_per_second_interleaved"] = interleaved[against]
-        figures["efficiency_interleaved"] = (
-            figures["achieved_gflops_per_second"] / interleaved[against]
-        )
-    return figures
+    return interleaved(figures, seconds, device)
 
 
 def end_to_end(
@@ -165,7 +141,7 @@ def end_to_end(
     """Batch 1 on ``count`` threads: the predictor, then the MRN's output frame ``at`` of the
     stream's ``frames`` (``MotionRefiner.frame``, as the stream's step refines), with the
     reference's float32 call (on its own 2 threads) in the same rotation."""
-    from mmar.bench.reference import THREADS, TOKENS, WIDTH, encoder
+    from mmar.bench.reference import calls as reference_calls
 
     one = torch.randn(1, 20, 3, 18, device=device)
     sequence = torch.randn(1, frames, 22, 6, device=device)
@@ -176,25 +152,20 @@ def end_to_end(
             model(one)
             refiner.frame(sequence, at)
 
-    def reference_call(model, tokens) -> None:
-        with threads(THREADS):
-            _reference_call(model, tokens, "fp32", device)
-
     calls = {path: partial(step, model) for path, model in models.items()}
-    tokens = torch.randn(REFERENCE_BATCH, TOKENS, WIDTH, device=device)
-    calls["reference_fp32"] = partial(reference_call, encoder(device), tokens)
+    calls["reference_fp32"] = reference_calls(device)["reference_fp32"]
     seconds = interleaved_seconds(calls, 2, 4 * repeats, device)
     reference = reference_figures(str(device))["fp32"]["windows_per_second"]
-    interleaved = REFERENCE_BATCH / seconds.pop("reference_fp32")
+    same_rotation = REFERENCE_BATCH / seconds.pop("reference_fp32")
     result = {"threads": count, "refiner_frames": frames, "refined_frame": at,
               "refiner_flops": mrn_flops,
-              "reference_fp32_windows_per_second_interleaved": interleaved}  # fmt: skip
+              "reference_fp32_windows_per_second_interleaved": same_rotation}  # fmt: skip
     for path, spent in seconds.items():
         result[path] = {
             "frames_per_second": 1 / spent,
             "ms_per_frame": 1e3 * spent,
             "vs_reference_fp32_windows_per_second": 1 / spent / reference,
-            "vs_reference_fp32_interleaved": 1 / spent / interleaved,
+            "vs_reference_fp32_interleaved": 1 / spent / same_rotation,
             **efficiency(window_flops[path] + mrn_flops, 1 / spent, precision_of(path), device),
         }
     return result

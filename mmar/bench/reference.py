@@ -14,6 +14,8 @@ Every ``mmar bench`` record carries this, measured in the same run (``mmar.bench
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from functools import partial
 
 import torch
 from torch import nn
@@ -40,6 +42,20 @@ def encoder(device: torch.device | str = "cpu") -> nn.TransformerEncoder:
 
 def autocast(precision: str, device: torch.device):
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def calls(device: torch.device | str = "cpu") -> dict[str, Callable[[], None]]:
+    """``reference_<precision>``: one call of the workload each (its threads, inference mode), to
+    time in turn with a benchmark's own calls (``mmar.bench.measure.interleaved_seconds``): on a
+    shared machine the load then falls on both alike, and their ratio is the steadier figure."""
+    device = torch.device(device)
+    model, tokens = encoder(device), torch.randn(BATCH, TOKENS, WIDTH, device=device)
+
+    def call(precision: str) -> None:
+        with threads(THREADS), torch.inference_mode(), autocast(precision, device):
+            model(tokens)
+
+    return {f"reference_{precision}": partial(call, precision) for precision in PRECISIONS}
 
 
 def measure(device: torch.device | str = "cpu") -> dict:

@@ -7,7 +7,10 @@ shapes (speed does not depend on the values). Per stage, batch (``--batches``, d
 released batch: 512 windows for the tokenizer and MAN, 1 clip of 500 frames for the MRN) and
 precision (float32, and bf16 autocast: the release trains MAN in mixed precision): the median of
 ``--steps`` timed steps after ``--warmup``, windows/s (the MRN: clips/s and frames/s), and the
-achieved GFLOP/s of forward + backward against the reference workload in the same precision.
+achieved GFLOP/s of forward + backward against the reference workload in the same precision: the
+reference measured once at the start (``efficiency``) and timed in turn with the steps
+(``efficiency_interleaved``, what the bounds are checked on: on a shared machine the load falls on
+both alike).
 
 The process keeps freed memory for reuse as training does (:mod:`mmar.allocator`); with
 ``--compile`` every network is compiled as ``fit.compile`` does (its warm-up steps compile).
@@ -22,8 +25,8 @@ import argparse
 import torch
 from hydra.utils import instantiate
 
-from mmar.bench import efficiency, peak_rss_mb, reference_figures
-from mmar.bench.measure import flops, median_seconds
+from mmar.bench import efficiency, interleaved, peak_rss_mb, reference_figures
+from mmar.bench.measure import flops, interleaved_seconds
 
 STAGES = ("tokenizer", "generator", "refiner")
 RELEASED_BATCH = {"tokenizer": 512, "generator": 512, "refiner": 1}
@@ -115,7 +118,9 @@ def throughput(
     stage: str, batch_size: int, precision: str, warmup: int, steps: int, device,
     compiled: bool = False,
 ):  # fmt: skip
+    from mmar.bench.reference import BATCH as REFERENCE_BATCH
     from mmar.bench.reference import autocast
+    from mmar.bench.reference import calls as reference_calls
 
     module, loss = build(stage, device)
     if compiled and module.not_compilable:
@@ -134,12 +139,22 @@ def throughput(
     step_flops = flops(step) + gru_training_flops(module, batch)  # eager: the counter sees aten
     if compiled:
         module.export().compile()  # as mmar.pipeline.train_stage does for fit.compile
-    seconds = median_seconds(step, max(warmup, 1 if compiled else 0), steps, device)
+    # The reference in this precision and in float32 (the release's bound goes through it), timed
+    # in turn with the steps.
+    calls = {"step": step} | {
+        name: call for name, call in reference_calls(device).items()
+        if name in (f"reference_{precision}", "reference_fp32")
+    }  # fmt: skip
+    timed = interleaved_seconds(calls, max(warmup, 1 if compiled else 0), steps, device)
+    seconds = timed["step"]
     result = {
         "batch": batch_size, "frames": frames, "precision": precision, "step_seconds": seconds,
         "windows_per_second": batch_size / seconds, "flops_per_step": step_flops,
         "flops_per_window": step_flops / batch_size,
-        **efficiency(step_flops / batch_size, batch_size / seconds, precision, device),
+        **interleaved(
+            efficiency(step_flops / batch_size, batch_size / seconds, precision, device), timed
+        ),
+        "reference_fp32_windows_per_second_interleaved": REFERENCE_BATCH / timed["reference_fp32"],
     }  # fmt: skip
     if stage == "refiner":
         result["frames_per_second"] = batch_size * frames / seconds
@@ -148,7 +163,8 @@ def throughput(
 
 def targets(measured: dict, device) -> dict:
     """Per stage and batch: the chosen precision (the faster measured), its efficiency, and where
-    it is bf16 its windows/s over the release's (both through the reference's float32 windows/s)."""
+    it is bf16 its windows/s over the release's (through the reference's float32 windows/s); both
+    against the reference timed in the same rotation where it was."""
     reference = reference_figures(str(device))["fp32"]["windows_per_second"]
     groups: dict[str, dict[str, dict]] = {}
     for key, figures in measured.items():
@@ -159,13 +175,14 @@ def targets(measured: dict, device) -> dict:
     checks = {}
     for stage_batch, runs in groups.items():
         chosen = max(runs, key=lambda p: runs[p]["windows_per_second"])
-        value = runs[chosen]["efficiency"]
+        value = runs[chosen].get("efficiency_interleaved", runs[chosen]["efficiency"])
         checks[f"efficiency/{stage_batch}"] = {
             "precision": chosen, "value": value, "met": value >= TARGETS["efficiency"]
         }  # fmt: skip
         release = TARGETS["release_vs_reference_fp32"].get(stage_batch.split("/")[0])
         if chosen == "bf16" and release is not None:
-            ratio = runs[chosen]["windows_per_second"] / reference / release
+            fp32 = runs[chosen].get("reference_fp32_windows_per_second_interleaved", reference)
+            ratio = runs[chosen]["windows_per_second"] / fp32 / release
             checks[f"bf16_over_release/{stage_batch}"] = {
                 "value": ratio, "met": ratio >= TARGETS["bf16_over_release"]
             }  # fmt: skip
