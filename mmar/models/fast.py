@@ -176,6 +176,17 @@ def reduced_decoder(tokenizer: MotionTokenizer, precision: str) -> MotionTokeniz
     return reduced
 
 
+def float32_encoder(tokenizer: MotionTokenizer) -> MotionTokenizer:
+    """The tokenizer whose ``encode`` runs its encoder's linears as the fast path's in float32
+    (oneDNN, prepacked: 2.1x faster at a batch of 64 windows on the CPU of docs/speed.md); the
+    same float32 math, only another kernel's rounding (a shallow copy, as :func:`reduced_decoder`)."""
+    fast = copy.copy(tokenizer)
+    fast._modules = dict(tokenizer._modules)
+    for part in ("encoder", "to_code"):
+        fast._modules[part] = with_linears(getattr(tokenizer, part), "fp32")
+    return fast
+
+
 def decoder_precision(precision: str, device: torch.device) -> str:
     """The decoder's linears follow MAN's precision, except that int8 is MAN's only (the decoder's
     output is the motion itself): under int8 the decoder rounds to bf16 where the device
@@ -194,8 +205,8 @@ def weights_key(module: nn.Module) -> tuple:
 
 
 class FastPath:
-    """A MAN's :class:`FastMAN` and the tokenizer's decoder in the matching precision, built on
-    first use and rebuilt when their weights change.
+    """A MAN's :class:`FastMAN` and the tokenizer's decoder in the matching precision (and its
+    float32 encoder, :meth:`encoder`), built on first use and rebuilt when their weights change.
 
     A plain object, not a module: a predictor holding it keeps its state dict unchanged.
     ``precision`` may be ``"auto"`` (:func:`mmar.models.precision.resolve`, once per MAN build).
@@ -222,6 +233,10 @@ class FastPath:
         """Call after :meth:`engine` (it fixes the precision)."""
         precision = decoder_precision(self.resolved or "fp32", next(tokenizer.parameters()).device)
         return self._cached("decoder", tokenizer, lambda t: reduced_decoder(t, precision))
+
+    def encoder(self, tokenizer: MotionTokenizer) -> MotionTokenizer:
+        """:func:`float32_encoder` of the tokenizer (in any precision)."""
+        return self._cached("encoder", tokenizer, float32_encoder)
 
     def _cached(self, name: str, source: nn.Module, build) -> nn.Module:
         key = weights_key(source)

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mmar.models.fast import FastPath
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.motionmar import Decoding, MotionMARPredictor, check_compatible
 from mmar.models.tokenizer import MotionTokenizer
@@ -118,6 +119,7 @@ class GeneratorStage(Stage):
         man = MANConfig(**self.config["model"])
         check_compatible(tok, man)
         self.freeze(tokenizer=tokenizer)
+        self._targets = FastPath()  # the tokenizer's float32 encoder, rebuilt if its weights change
         self.man = MotionAutoregressiveNetwork(man)
         # A plain attribute, not a submodule: the predictor wraps the live MAN and tokenizer.
         self.validate_with(
@@ -131,7 +133,7 @@ class GeneratorStage(Stage):
         scales = self.man.config.scales
         # The targets in float32 outside any autocast (as released), in eval mode (see train()).
         with torch.no_grad(), torch.autocast(self.device.type, enabled=False):
-            indices = self.tokenizer.encode(batch["targets"].float())
+            indices = self._target_encoder().encode(batch["targets"].float())
             inputs = self.man.teacher_inputs(self.tokenizer.quantizer, indices)
         outputs = self.man(batch["trackers"], inputs).float()
         target = torch.cat(indices, dim=1)
@@ -145,6 +147,19 @@ class GeneratorStage(Stage):
             terms["acc"] = correct.mean()
         loss = weigh_scales(per_position, scales, self.loss_config.scale_weighting)
         return loss, terms
+
+    def _target_encoder(self) -> MotionTokenizer:
+        """The frozen tokenizer with its encoder on the fast path's float32 linears where the
+        targets are tokens.
+
+        Encoding the targets was 265 of a bf16 step's 1700 ms at batch 64 (124 ms this way). The
+        step reads only the token indices (teacher forcing rebuilds its inputs from them), and a
+        kernel's rounding moves a latent by ~1e-7, far less than the gap between two codes'
+        distances: the indices, and so training, stay the same (tests/stages). Continuous latents
+        (``continuous_ae``) are the targets themselves, so they keep the exact encoder."""
+        if self.tokenizer.quantizer.codebook is None:  # continuous latents: the exact encoder
+            return self.tokenizer
+        return self._targets.encoder(self.tokenizer)
 
     def _log_terms(self, split: str, loss: Tensor, terms: dict[str, Tensor], size: int) -> None:
         sync = split != "train"  # under DDP: validation's are the mean of the ranks'

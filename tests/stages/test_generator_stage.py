@@ -98,6 +98,31 @@ def test_every_man_parameter_learns_and_the_tokenizer_gets_no_gradient(
     assert set(terms) >= {f"{kind}/{t}" for t in scales}
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_the_targets_are_the_tokenizers_own_tokens(variant, store, data, tokenizer_paths):
+    """The stage encodes its targets on the fast path's float32 linears (``_target_encoder``):
+    the same indices as the tokenizer's own ``encode`` on the store's windows, the weights it
+    holds followed when they change; continuous latents keep the exact encoder."""
+    stage = make_stage(data, tokenizer_paths, variant).train()
+    windows = datamodule(store, windows_per_sequence=16).train_dataset()
+    targets = windows.__getitems__(list(range(len(windows))))["targets"]
+
+    def same_targets() -> bool:
+        with torch.no_grad():
+            pairs = zip(stage._target_encoder().encode(targets),
+                        stage.tokenizer.encode(targets), strict=True)  # fmt: skip
+            return all(torch.equal(fast, exact) for fast, exact in pairs)
+
+    encoder = stage._target_encoder()
+    assert (encoder is stage.tokenizer) == (variant == "continuous")
+    assert same_targets()
+    with torch.no_grad():
+        stage.tokenizer.encoder.proj.weight.mul_(-1.0)  # as a load_state_dict would change it
+    assert same_targets()
+    if variant != "continuous":
+        assert stage._target_encoder() is not encoder  # rebuilt from the new weights
+
+
 @needs_cxx
 def test_a_compiled_man_trains_to_the_eager_losses(store, data, tokenizer_paths):
     """``fit.compile``: ``nn.Module.compile`` of MAN in place keeps its state dict and, without
