@@ -128,6 +128,19 @@ def test_weight_bytes_count_man_once_per_scale_in_each_paths_precision(monkeypat
     assert figures["bf16"]["frames_per_second_at_bandwidth"] == pytest.approx(1e9 / fast["bf16"])
 
 
+def test_stored_bytes_count_every_int8_weight_once():
+    """fbgemm hands out fresh unpacked copies of its weights: each is counted (1 byte a weight,
+    a float32 bias), however the ids of freed copies are reused."""
+    from mmar.models.linears import int8_linear
+
+    sizes = [(64, 32), (48, 64), (32, 48)] * 4
+    layers = torch.nn.Sequential(
+        *(int8_linear(torch.randn(o, i), torch.zeros(o)) for o, i in sizes)
+    )
+    expected = sum(o * i + 4 * o for o, i in sizes)
+    assert [measure.stored_bytes(layers) for _ in range(3)] == [expected] * 3
+
+
 def test_read_bandwidth_is_a_positive_rate():
     assert measure.read_bandwidth(repeats=1) > 0
 

@@ -108,15 +108,12 @@ def read_bandwidth(device="cpu", count: int | None = None, repeats: int = 7) -> 
 def stored_bytes(*modules: torch.nn.Module) -> int:
     """Bytes of the tensors the modules hold (parameters, buffers, fbgemm's packed int8 weights):
     what a call that uses each once reads from memory when none of it is in cache."""
-    total, seen = 0, set()
+    tensors: dict[int, torch.Tensor] = {}  # by id, each kept alive so that no id is reused
     for module in modules:
         for m in module.modules():
-            tensors = [*m.parameters(recurse=False), *m.buffers(recurse=False)]
+            held = [*m.parameters(recurse=False), *m.buffers(recurse=False)]
             packed = getattr(m, "_packed_params", None)
             if packed is not None and hasattr(packed, "_weight_bias"):
-                tensors += [t for t in packed._weight_bias() if t is not None]
-            for t in tensors:
-                if id(t) not in seen:
-                    seen.add(id(t))
-                    total += t.numel() * t.element_size()
-    return total
+                held += [t for t in packed._weight_bias() if t is not None]  # fresh unpacked copies
+            tensors |= {id(t): t for t in held if id(t) not in tensors}
+    return sum(t.numel() * t.element_size() for t in tensors.values())
