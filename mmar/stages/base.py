@@ -66,7 +66,7 @@ class Stage(L.LightningModule):
     # Whether fit.compile may compile the network (docs/speed.md: where it was measured to work
     # and pay). None: it may; else why not.
     not_compilable: ClassVar[str | None] = (
-        "only MAN's stage was measured compiled (1.06-1.21x); torch 2.13's CPU inductor aborts "
+        "only MAN's stage was measured compiled (1.00-1.21x); torch 2.13's CPU inductor aborts "
         "in the tokenizer's backward (free(): invalid next size) and a GRU gains nothing"
     )
 

@@ -63,8 +63,8 @@ class Fit:
     windows_per_sequence: int = 500  # an "epoch" = this many random windows per training sequence
     grad_clip: float | None = None
     precision: str | None = None  # null: the trainer's (conf/trainer)
-    # torch.compile the trained network's forward (docs/speed.md): MAN's step 1.06-1.21x faster
-    # on the 2-core CPU (two measurements), after 40-55 s of compilation (more for eval mode).
+    # torch.compile the trained network's forward (docs/speed.md): MAN's bf16 step 1.15x faster
+    # on the 2-core CPU, float32 1.00x, after 40-55 s of compilation (more for eval mode).
     # Compiled kernels round differently, so a stage's key hashes it when it is on.
     compile: bool = False
     val_sequences: int | None = None  # null: every validation sequence
