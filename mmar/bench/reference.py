@@ -61,20 +61,16 @@ def calls(device: torch.device | str = "cpu") -> dict[str, Callable[[], None]]:
 def measure(device: torch.device | str = "cpu") -> dict:
     """The reference figures, on ``THREADS`` threads (the caller's thread count is restored)."""
     device = torch.device(device)
-    with threads(THREADS):
-        model = encoder(device)
-        x = torch.randn(BATCH, TOKENS, WIDTH, device=device)
-        with torch.inference_mode():
-            window_flops = flops(model, x[:1])
-            figures = {}
-            for precision in PRECISIONS:
-                with autocast(precision, device):
-                    seconds = median_seconds(lambda: model(x), WARMUP, REPEATS, device)
-                figures[precision] = {
-                    "seconds": seconds,
-                    "windows_per_second": BATCH / seconds,
-                    "gflops_per_second": BATCH * window_flops / seconds / 1e9,
-                }
+    with threads(THREADS), torch.inference_mode():
+        window_flops = flops(encoder(device), torch.randn(1, TOKENS, WIDTH, device=device))
+    figures = {}
+    for name, call in calls(device).items():
+        seconds = median_seconds(call, WARMUP, REPEATS, device)
+        figures[name.removeprefix("reference_")] = {
+            "seconds": seconds,
+            "windows_per_second": BATCH / seconds,
+            "gflops_per_second": BATCH * window_flops / seconds / 1e9,
+        }
     workload = dict(
         width=WIDTH, heads=HEADS, ffn=FFN, depth=DEPTH, tokens=TOKENS, batch=BATCH,
         threads=THREADS, warmup=WARMUP, repeats=REPEATS, statistic="median",
