@@ -31,7 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 # The commands that run models in batches keep freed memory for reuse (mmar.allocator), as
 # training does: otherwise glibc page-faults every window's large caches in afresh (the bf16
-# fast path at batch 64: 106-110 against 112-137 frames/s, three process pairs).
+# fast path at batch 64: 17.9 thousand faults a window against none; 1.06x, the median of seven
+# process pairs, docs/speed.md).
 RETAINS_MEMORY = ("evaluate", "reconstruct", "bench")
 
 

@@ -115,5 +115,5 @@ def stored_bytes(*modules: torch.nn.Module) -> int:
             packed = getattr(m, "_packed_params", None)
             if packed is not None and hasattr(packed, "_weight_bias"):
                 held += [t for t in packed._weight_bias() if t is not None]  # fresh unpacked copies
-            tensors |= {id(t): t for t in held if id(t) not in tensors}
+            tensors |= {id(t): t for t in held}  # an id seen before is the same live tensor
     return sum(t.numel() * t.element_size() for t in tensors.values())
