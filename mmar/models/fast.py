@@ -8,19 +8,23 @@ grouping of operations, not the math:
   condition is the same for every scale; the exact path recomputes it per block and scale), with
   ``1 + scale`` added once;
 - the KV cache is one tensor per window written in place (the exact path concatenates per scale),
-  read by two batched products and a softmax (the exact path's fused attention kernel is slower
-  than that at 35 keys on the CPU);
+  read by two batched products and a softmax (:func:`attend`: the fused attention kernel, which
+  the exact path uses, is slower than that at 35 keys on the CPU, but for bf16 at one or two
+  windows);
 - queries and keys are normalised in one call, in place in the qkv output, with the temperature in
   the same multiply; modulations and residual updates are single ``addcmul`` kernels;
 - SAC's two temporal convolutions run as products over neighbouring frames
   (:class:`FastTrackerEncoder`: torch's CPU convolution takes a slow path for one window);
 - the linears are :mod:`mmar.models.linears`' (oneDNN on the CPU, bias and GELU fused, weights
   prepacked), and ``precision`` (:data:`PRECISIONS`) picks their arithmetic: float32, bfloat16
-  (the input rounded to bf16, the output returned in float32) or int8 (dynamic quantisation,
-  fbgemm: weights per output channel, the activations per call). SAC, norms, attention, residuals
-  and everything the quantiser does stay float32. :class:`FastPath` also gives the tokenizer's
-  decoder with the fast path's linears (:func:`decoder_precision`): float32 under fp32, bf16 under
-  bf16, and under int8 bf16 where the CPU multiplies it natively.
+  or int8 (dynamic quantisation, fbgemm: weights per output channel, the activations per call).
+  Under bf16 the blocks' activations are bf16 as well (:func:`activation_dtype`: the residual
+  stream, modulations, attention and KV cache), so no product's output is converted on its way
+  to the next; norms and softmax accumulate in float32 inside their kernels, SAC's products run
+  in bf16 and return float32, and the logits are float32. Under fp32 and int8 every activation is
+  float32, and everything the quantiser does is float32 in every precision. :class:`FastPath`
+  also gives the tokenizer's decoder with the fast path's linears (:func:`decoder_precision`):
+  float32 under fp32, bf16 under bf16, and under int8 bf16 where the CPU multiplies it natively.
 
 In float32 it equals the exact path to 1e-5 (tests/models/test_fast.py). An engine is a snapshot of
 MAN's weights: :class:`FastPath` rebuilds it when they change.
@@ -44,6 +48,7 @@ DECODER_PARTS = ("tracker_proj", "decoder", "head")
 NORM_EPS = 1e-12  # F.normalize's
 MODULATIONS = 6  # per block: gamma1, gamma2, scale1, scale2, shift1, shift2 (the Block's order)
 SCALE_ROWS = (2, 3)
+FUSED_BF16_BATCH = 2  # the largest batch that attends with the fused kernel in bf16
 
 
 class FastBlock(nn.Module):
@@ -54,11 +59,12 @@ class FastBlock(nn.Module):
         attn, fc1, fc2 = block.attn, block.mlp[0], block.mlp[2]
         self.heads, self.eps = attn.heads, block.norm.eps
         bias = torch.cat([attn.q_bias, torch.zeros_like(attn.q_bias), attn.v_bias]).detach()
-        self.qkv = make_linear(attn.qkv.weight, bias, precision)
-        self.proj = make_linear(attn.proj.weight, attn.proj.bias, precision)
-        # GELU fused into fc1's product; in bf16 its output goes straight into fc2
+        # keep: in bf16 every product returns bf16, the dtype of the block's activations
+        self.qkv = make_linear(attn.qkv.weight, bias, precision, keep=True)
+        self.proj = make_linear(attn.proj.weight, attn.proj.bias, precision, keep=True)
+        # GELU fused into fc1's product
         self.fc1 = make_linear(fc1.weight, fc1.bias, precision, "gelu_tanh", keep=True)
-        self.fc2 = make_linear(fc2.weight, fc2.bias, precision)
+        self.fc2 = make_linear(fc2.weight, fc2.bias, precision, keep=True)
         temperature = attn.log_temperature.detach().clamp(max=MAX_LOG_TEMPERATURE).exp()
         temperature = temperature.view(self.heads, 1)
         # One multiply scales the normalised queries by the temperature and leaves the keys.
@@ -72,15 +78,34 @@ class FastBlock(nn.Module):
         h = torch.addcmul(shift1, F.layer_norm(x, (width,), eps=self.eps), scale1)
         qkv = self.qkv(h).view(batch, n, 3, self.heads, -1)
         qk = qkv[:, :, :2]
-        qk.mul_(self.qk_scale / qk.norm(dim=-1, keepdim=True).clamp_min(NORM_EPS))
+        # one factor per head vector, in qk's dtype: a mixed-dtype in-place multiply would copy qk
+        qk.mul_((self.qk_scale / qk.norm(dim=-1, keepdim=True).clamp_min(NORM_EPS)).to(qk.dtype))
         cache[:, :, :, start:end] = qkv[:, :, 1:].permute(2, 0, 3, 1, 4)
         keys, values = cache[:, :, :, :end]  # [B, H, end, D] each, batch and heads one stride
-        # At most 35 keys: two batched products beat the fused kernel's per-head blocks here.
-        scores = qkv[:, :, 0].transpose(1, 2) @ keys.transpose(-1, -2)  # scale 1: q has it
-        out = scores.softmax(dim=-1) @ values
+        out = attend(qkv[:, :, 0].transpose(1, 2), keys, values)
         x = torch.addcmul(x, self.proj(out.transpose(1, 2).reshape(batch, n, width)), gamma1)
         h = torch.addcmul(shift2, F.layer_norm(x, (width,), eps=self.eps), scale2)
         return torch.addcmul(x, self.fc2(self.fc1(h)), gamma2)
+
+
+def activation_dtype(precision: str) -> torch.dtype:
+    """The blocks' activations (residual stream, modulations, KV cache): bf16 under bf16, where
+    every product of a block returns bf16 and none is converted (the conversions had taken some 7 %
+    of a batch of 64 windows, docs/speed.md), float32 under fp32 and int8 (fbgemm's products
+    return float32)."""
+    return torch.bfloat16 if precision == "bf16" else torch.float32
+
+
+def attend(q: Tensor, keys: Tensor, values: Tensor) -> Tensor:
+    """Softmax attention of ``q [B, H, n, D]`` (scaled already) over at most 35 keys.
+
+    Two batched products and a softmax beat the fused kernel's per-head blocks at so few keys,
+    except for bf16 at one or two windows, where the fused kernel is 1.2-2x faster than bf16
+    products that small (docs/speed.md).
+    """
+    if q.dtype == torch.bfloat16 and q.shape[0] <= FUSED_BF16_BATCH:
+        return F.scaled_dot_product_attention(q, keys, values, scale=1.0)
+    return (q @ keys.transpose(-1, -2)).softmax(dim=-1) @ values
 
 
 def conv_taps(conv: nn.Conv1d) -> Tensor:
@@ -99,25 +124,26 @@ def neighbours(x: Tensor) -> Tensor:
 
 class FastTrackerEncoder(nn.Module):
     """SAC's :class:`~mmar.models.control.TrackerEncoder` with its convolutions as products over
-    neighbouring frames (torch's CPU convolution takes a slow path for a single window), in float32:
-    SAC's features set the condition of every block."""
+    neighbouring frames (torch's CPU convolution takes a slow path for a single window); products
+    in bf16 under bf16 (as autocast runs convolutions), float32 otherwise, the output float32."""
 
-    def __init__(self, encoder: nn.Module) -> None:
+    def __init__(self, encoder: nn.Module, precision: str = "fp32") -> None:
         super().__init__()
         conv1, _, conv2 = encoder.temporal
-        self.embed = make_linear(encoder.embed.weight, encoder.embed.bias, "fp32")
-        self.conv1 = make_linear(conv_taps(conv1), conv1.bias, "fp32", "relu")
-        self.conv2 = make_linear(conv_taps(conv2), conv2.bias, "fp32")
+        precision = "bf16" if precision == "bf16" else "fp32"  # int8 is MAN's blocks' only
+        self.embed = make_linear(encoder.embed.weight, encoder.embed.bias, precision, keep=True)
+        self.conv1 = make_linear(conv_taps(conv1), conv1.bias, precision, "relu", keep=True)
+        self.conv2 = make_linear(conv_taps(conv2), conv2.bias, precision)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.conv2(neighbours(self.conv1(neighbours(self.embed(x)))))
 
 
-def fast_sac(sac: nn.Module) -> nn.Module:
+def fast_sac(sac: nn.Module, precision: str = "fp32") -> nn.Module:
     """MAN's SAC with :class:`FastTrackerEncoder` (a shallow copy: its other parts are SAC's)."""
     fast = copy.copy(sac)
     fast._modules = dict(sac._modules)
-    fast._modules["encoder"] = FastTrackerEncoder(sac.encoder)
+    fast._modules["encoder"] = FastTrackerEncoder(sac.encoder, precision)
     return fast
 
 
@@ -133,7 +159,7 @@ class FastMAN(nn.Module):
             raise RuntimeError("FastMAN: call man.eval() first (it has no drop-path)")
         c = man.config
         self.man, self.precision = man, precision
-        self.sac = fast_sac(man.sac)
+        self.sac = fast_sac(man.sac, precision)
         adas = [block.ada[-1] for block in man.blocks] + [man.head_norm.ada[-1]]
         weight = torch.cat([ada.weight.detach() for ada in adas])
         self.ada = make_linear(weight, torch.cat([ada.bias.detach() for ada in adas]), precision)
@@ -149,11 +175,13 @@ class FastMAN(nn.Module):
         man, c = self.man, self.man.config
         batch = control.cond.shape[0]
         modulations = self.ada(F.silu(control.cond)).view(batch, -1, c.width) + self.offset
+        modulations = modulations.to(activation_dtype(self.precision))
         head_scale, head_shift = modulations[:, -2:].split(1, dim=1)
-        cache = control.cond.new_empty(c.depth, 2, batch, c.heads, c.length, c.width // c.heads)
+        shape = (c.depth, 2, batch, c.heads, c.length, c.width // c.heads)
+        cache = control.cond.new_empty(shape, dtype=activation_dtype(self.precision))
 
         def run(content: Tensor, start: int, end: int) -> Tensor:
-            x = man._embed(content, control, start)
+            x = man._embed(content, control, start).to(modulations.dtype)
             for i, layer in enumerate(self.layers):
                 rows = modulations[:, MODULATIONS * i : MODULATIONS * (i + 1)]
                 x = layer(x, rows, cache[i], start, end)

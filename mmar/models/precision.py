@@ -5,8 +5,9 @@
 products (no ``avx512_bf16`` / ``amx_bf16`` flag) it is float32 without measuring; otherwise it
 times MAN's fast blocks at batch 1 and 64 in both precisions once and keeps bf16 only where it wins
 at both (the choice is for every batch a model will see), then caches the choice in
-``<mmar cache>/inference_precision.json`` under the machine, the torch version, the thread count
-and MAN's sizes: one measurement per machine and model size, not per process.
+``<mmar cache>/inference_precision.json`` under the machine, the torch version, the thread count,
+MAN's sizes and the fast path's revision: one measurement per machine and model size, not per
+process.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ CACHE_FILE = "inference_precision.json"
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 MEASURED_BATCHES = (1, 64)
 REPEATS = 3
+# Part of the cache key: raised whenever the fast path's float32 / bf16 balance changes (2: the
+# blocks keep their activations in bf16), so that a choice timed on an older engine is timed again.
+ENGINE_REVISION = 2
 
 
 def check(precision: str) -> str:
@@ -71,7 +75,8 @@ def machine_key(device: torch.device) -> str:
 
 def model_key(man) -> str:
     c = man.config
-    return f"man d{c.depth} w{c.width} h{c.heads} v{c.out_dim} scales {list(c.scales)}"
+    sizes = f"man d{c.depth} w{c.width} h{c.heads} v{c.out_dim} scales {list(c.scales)}"
+    return f"{sizes} | engine {ENGINE_REVISION}"
 
 
 def cache_path() -> Path:

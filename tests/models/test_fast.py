@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from mmar.models import precision as precision_module
-from mmar.models.fast import FastMAN
+from mmar.models.fast import FUSED_BF16_BATCH, FastMAN, attend
 from mmar.models.linears import FusedLinear
 from mmar.models.motionmar import MotionMARPredictor
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
@@ -118,8 +118,9 @@ def test_reduced_precisions_run_reduced_and_stay_close(precision):
 
     Bound: bf16 keeps 8 significant bits (relative rounding 2^-9 = 2e-3 per operand) and int8 per
     channel 1/254 of a row's largest weight; here (2 blocks, decoded values up to 0.3) the
-    deviations measure 5e-5 (bf16) and 2e-4 (int8), so 1e-2 leaves a 50x margin while a wrong row
-    or scale (changes of the values' own size) still fails; the fp32 fast path stays within 1e-5.
+    deviations measure 1.5e-3 (bf16) and 1.6e-3 (int8, whose decoder rounds to bf16 on a CPU with
+    bf16 units), so 1e-2 leaves a 6x margin while a wrong row or scale (changes of the values' own
+    size) still fails; the fp32 fast path stays within 1e-5.
     """
     predictor = tiny_predictor(exact=False, precision=precision)
     x = trackers(4)
@@ -251,3 +252,45 @@ def test_the_reconstructor_switches_its_predictor():
     assert exact.set_precision("exact").predictor.fast is None
     with pytest.raises(ValueError, match="no fast path"):
         Reconstructor(torch.nn.Identity(), None, (15, 20, 21), precision="int8")
+
+
+@pytest.mark.parametrize(("precision", "dtype"), [("fp32", torch.float32),
+                                                  ("bf16", torch.bfloat16),
+                                                  ("int8", torch.float32)])  # fmt: skip
+def test_the_blocks_activations_are_in_the_products_dtype(precision, dtype):
+    """Under bf16 every product of a block returns bf16 and the blocks' residual stream, SAC's
+    hidden layers and the KV cache stay bf16 (no conversion between products); the logits the
+    quantiser reads are float32 in every precision."""
+    man = make_man()
+    engine, seen = FastMAN(man, precision), {}
+
+    def keep(name: str, index: int):  # a hook that returns None, so that it changes nothing
+        return lambda module, args, *out: seen.update({name: [*args, *out][index]}) and None
+
+    hooks = [
+        engine.layers[0].register_forward_pre_hook(keep("cache", 2)),
+        engine.layers[0].register_forward_hook(keep("block", -1)),
+        engine.head.register_forward_hook(keep("logits", -1)),
+    ]
+    man.rollout(trackers(3), quantizer_for(man), mode="soft", engine=engine)
+    for hook in hooks:
+        hook.remove()
+    assert seen["block"].dtype == seen["cache"].dtype == dtype
+    assert seen["logits"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("batch", [1, FUSED_BF16_BATCH + 1])  # the fused kernel, the products
+def test_bf16_attention_is_softmax_attention(batch):
+    """Both of :func:`attend`'s ways agree with float64 softmax attention of the same bf16 inputs.
+
+    Bound: the scores (up to ~3 here) and the weights are rounded to bf16 (2^-9 relative each), so
+    the output, a weighted mean of values of order 1, moves by about 1e-2 at most; 3e-2 leaves
+    that margin, while a wrong scale, transpose or normalisation moves it by O(1).
+    """
+    generator = torch.Generator().manual_seed(0)
+    q, keys, values = (torch.randn(batch, 4, n, 64, generator=generator) for n in (10, 15, 15))
+    q, keys, values = (q / 8).bfloat16(), keys.bfloat16(), values.bfloat16()
+    out = attend(q, keys, values)
+    weights = (q.double() @ keys.double().transpose(-1, -2)).softmax(dim=-1)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.double(), weights @ values.double(), rtol=0, atol=3e-2)
