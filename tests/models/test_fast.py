@@ -258,9 +258,9 @@ def test_the_reconstructor_switches_its_predictor():
                                                   ("bf16", torch.bfloat16),
                                                   ("int8", torch.float32)])  # fmt: skip
 def test_the_blocks_activations_are_in_the_products_dtype(precision, dtype):
-    """Under bf16 every product of a block returns bf16 and the blocks' residual stream, SAC's
-    hidden layers and the KV cache stay bf16 (no conversion between products); the logits the
-    quantiser reads are float32 in every precision."""
+    """Under bf16 every product of a block returns bf16, and the blocks' residual stream and KV
+    cache are bf16 (no conversion between products); under fp32 and int8 they are float32, and
+    the logits the quantiser reads are float32 in every precision."""
     man = make_man()
     engine, seen = FastMAN(man, precision), {}
 
@@ -283,9 +283,10 @@ def test_the_blocks_activations_are_in_the_products_dtype(precision, dtype):
 def test_bf16_attention_is_softmax_attention(batch):
     """Both of :func:`attend`'s ways agree with float64 softmax attention of the same bf16 inputs.
 
-    Bound: the scores (up to ~3 here) and the weights are rounded to bf16 (2^-9 relative each), so
-    the output, a weighted mean of values of order 1, moves by about 1e-2 at most; 3e-2 leaves
-    that margin, while a wrong scale, transpose or normalisation moves it by O(1).
+    Bound: the scores (up to 3.6 here) and the weights are rounded to bf16 (2^-9 relative each),
+    and the output, a weighted mean of values of order 1, moved by 5e-3 (fused) and 8e-3
+    (products); 3e-2 leaves 4x that, while the fused kernel's default 1/sqrt(64) scale in place of
+    1 moves it by 1.4-1.8, as would a wrong transpose or normalisation.
     """
     generator = torch.Generator().manual_seed(0)
     q, keys, values = (torch.randn(batch, 4, n, 64, generator=generator) for n in (10, 15, 15))
