@@ -217,3 +217,27 @@ def test_every_record_carries_the_reference(monkeypatch, tmp_path, stub_referenc
     assert bench.cli(["fake", "--out", str(tmp_path)]) == 0
     record = json.loads((tmp_path / "fake.json").read_text())
     assert record["reference"] == STUB_REFERENCE and record["figure"] == 1.0
+
+
+def test_the_bounds_are_the_chosen_paths():
+    """Issue 18's bounds are checked on the fast path in the precision ``auto`` picks, end to end
+    on the benchmark's thread count, the stream on every thread count; other paths only compare."""
+    from mmar.bench.generator import bounds
+
+    checks = {
+        name: {"value": 1.0, "met": True}
+        for name in (
+            "efficiency_batch64/exact", "efficiency_batch64/bf16", "efficiency_batch64/fp32",
+            "end_to_end_batch1/threads1/bf16", "end_to_end_batch1/threads2/bf16",
+            "end_to_end_batch1/threads2/fp32", "stream_p99_over_median/threads1/bf16",
+            "stream_p99_over_median/threads2/bf16", "stream_p99_over_median/threads2/int8",
+            "cuda_fps_batch1",
+        )
+    }  # fmt: skip
+    assert sorted(bounds(checks, "bf16", threads=2)) == [
+        "cuda_fps_batch1", "efficiency_batch64/bf16", "end_to_end_batch1/threads2/bf16",
+        "stream_p99_over_median/threads1/bf16", "stream_p99_over_median/threads2/bf16",
+    ]  # fmt: skip
+    assert sorted(bounds(checks, "fp32", threads=2)) == [
+        "cuda_fps_batch1", "efficiency_batch64/fp32", "end_to_end_batch1/threads2/fp32",
+    ]  # fmt: skip

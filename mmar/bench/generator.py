@@ -10,8 +10,11 @@ trained ones. Two parts:
   efficiency against the reference workload (``mmar bench reference``);
 - ``online`` (:mod:`mmar.bench.online`): output frames/s of the online protocol per path (exact,
   fast fp32 / bf16 / int8) and batch, end to end at batch 1 with the MRN, the latency of
-  ``stream().step``, and ``targets``: issue 18's bounds, met or not. A missed target makes the
-  command exit 1.
+  ``stream().step``, and ``targets``: issue 18's bounds per path, met or not. ``bounds`` holds
+  those the issue sets, on the path a user gets: the fast path in the precision ``auto`` picks on
+  this machine (``chosen_precision``), end to end on ``--threads`` threads. A missed bound makes
+  the command exit 1; the other paths' checks are there to compare (the exact path is the
+  published-protocol one, and fp32 or int8 are a user's explicit choice).
 
 FLOPs per window come from ``torch.utils.flop_counter`` at batch 1, which counts matrix products,
 convolutions and attention (2 FLOPs per multiply-add) and leaves out elementwise work (norms,
@@ -178,7 +181,24 @@ def targets(online: dict, device: torch.device) -> dict:
     return {name: {"value": value, "met": met} for name, (value, met) in checks.items()}
 
 
+def bounds(checks: dict, chosen: str, threads: int) -> dict:
+    """The checks of :func:`targets` that issue 18 sets: batch-64 efficiency, batch-1 end to end
+    on ``threads`` threads and the stream's latency on every thread count measured, all on the
+    fast path in the precision ``chosen``; and the GPU's batch-1 frames/s where there is one."""
+    named = (f"efficiency_batch64/{chosen}", f"end_to_end_batch1/threads{threads}/{chosen}",
+             "cuda_fps_batch1")  # fmt: skip
+
+    def wanted(name: str) -> bool:
+        if name.startswith("stream_p99_over_median/"):
+            return name.endswith(f"/{chosen}")
+        return name in named
+
+    return {name: check for name, check in checks.items() if wanted(name)}
+
+
 def run(args: argparse.Namespace) -> dict:
+    from mmar.models.precision import resolve
+
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     tokenizer, man, refiner = released(device)
@@ -195,5 +215,7 @@ def run(args: argparse.Namespace) -> dict:
     if device.type != "cuda":
         note = "not measured: no GPU in this run"
         results["targets"]["cuda_fps_batch1"] = {"value": None, "met": None, "note": note}
-    results["ok"] = all(t["met"] is not False for t in results["targets"].values())
+    results["chosen_precision"] = chosen = resolve("auto", man)
+    results["bounds"] = bounds(results["targets"], chosen, args.threads)
+    results["ok"] = all(t["met"] is not False for t in results["bounds"].values())
     return results
