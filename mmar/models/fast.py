@@ -159,6 +159,7 @@ class FastMAN(nn.Module):
             raise RuntimeError("FastMAN: call man.eval() first (it has no drop-path)")
         c = man.config
         self.man, self.precision = man, precision
+        self.activations = activation_dtype(precision)
         self.sac = fast_sac(man.sac, precision)
         adas = [block.ada[-1] for block in man.blocks] + [man.head_norm.ada[-1]]
         weight = torch.cat([ada.weight.detach() for ada in adas])
@@ -175,13 +176,13 @@ class FastMAN(nn.Module):
         man, c = self.man, self.man.config
         batch = control.cond.shape[0]
         modulations = self.ada(F.silu(control.cond)).view(batch, -1, c.width) + self.offset
-        modulations = modulations.to(activation_dtype(self.precision))
+        modulations = modulations.to(self.activations)
         head_scale, head_shift = modulations[:, -2:].split(1, dim=1)
         shape = (c.depth, 2, batch, c.heads, c.length, c.width // c.heads)
-        cache = control.cond.new_empty(shape, dtype=activation_dtype(self.precision))
+        cache = control.cond.new_empty(shape, dtype=self.activations)
 
         def run(content: Tensor, start: int, end: int) -> Tensor:
-            x = man._embed(content, control, start).to(modulations.dtype)
+            x = man._embed(content, control, start).to(self.activations)
             for i, layer in enumerate(self.layers):
                 rows = modulations[:, MODULATIONS * i : MODULATIONS * (i + 1)]
                 x = layer(x, rows, cache[i], start, end)

@@ -264,8 +264,8 @@ def test_the_blocks_activations_are_in_the_products_dtype(precision, dtype):
     man = make_man()
     engine, seen = FastMAN(man, precision), {}
 
-    def keep(name: str, index: int):  # a hook that returns None, so that it changes nothing
-        return lambda module, args, *out: seen.update({name: [*args, *out][index]}) and None
+    def keep(name: str, index: int):  # returns update's None, so the hook changes nothing
+        return lambda module, args, *out: seen.update({name: [*args, *out][index]})
 
     hooks = [
         engine.layers[0].register_forward_pre_hook(keep("cache", 2)),
