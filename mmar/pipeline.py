@@ -95,7 +95,10 @@ def stage_config(name: str, cfg: DictConfig) -> tuple[dict, dict, dict]:
     if not schedule.get("compile"):  # keys from before the option stay what they were
         schedule.pop("compile", None)
     precision = stage_precision(cfg.trainer, fit)
-    hashed = {"stage": section, "fit": schedule, "seed": cfg.seed, "precision": precision}
+    stage = dict(section)
+    if isinstance(stage.get("optim"), dict) and stage["optim"].get("fused", False) is None:
+        stage["optim"] = {k: v for k, v in stage["optim"].items() if k != "fused"}  # as compile
+    hashed = {"stage": stage, "fit": schedule, "seed": cfg.seed, "precision": precision}
     if cfg.get("callbacks"):  # a callback may change what is trained (early stopping, ...)
         hashed["callbacks"] = OmegaConf.to_container(cfg.callbacks, resolve=True)
     return section, fit, hashed

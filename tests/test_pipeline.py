@@ -304,6 +304,19 @@ def test_the_tokenizer_trains_in_float32_under_a_mixed_precision_trainer():
     assert stage_config("refiner", gpu)[2]["precision"] == "16-mixed"
 
 
+def test_an_unset_fused_optimiser_leaves_stage_keys_as_they_were():
+    """``optim.fused: null`` (fused under bf16, the loop in float32) is not hashed, so the keys
+    of the shipped records' stages stay what they were; a set value is."""
+    from mmar.pipeline import stage_config
+
+    default = compose("train", TINY)
+    for name in ("tokenizer", "generator", "refiner"):
+        assert default[name].optim.fused is None
+        assert "fused" not in stage_config(name, default)[2]["stage"]["optim"]
+    forced = compose("train", [*TINY, "generator.optim.fused=true"])
+    assert stage_config("generator", forced)[2]["stage"]["optim"]["fused"] is True
+
+
 @needs_cxx
 def test_a_compiled_stage_trains_under_its_own_key(tmp_path):
     """``fit.compile``: the stage trains and validates compiled, under a key of its own; an eager

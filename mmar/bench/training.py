@@ -2,7 +2,8 @@
 
 A step is what training does per batch: the stage's forward pass and every loss term at the
 release's weights (FK included), the backward pass and the optimiser's step (the release's AdamW
-groups; no gradient clipping or schedule, which are elementwise), on random inputs of the right
+groups, fused under bf16 as training builds it; no gradient clipping or schedule, which are
+elementwise), on random inputs of the right
 shapes (speed does not depend on the values). Per stage, batch (``--batches``, default 64 and the
 released batch: 512 windows for the tokenizer and MAN, 1 clip of 500 frames for the MRN) and
 precision (float32, and bf16 autocast: the release trains MAN in mixed precision): the median of
@@ -23,10 +24,11 @@ from __future__ import annotations
 import argparse
 
 import torch
-from hydra.utils import instantiate
 
+from mmar.autoprecision import LIGHTNING
 from mmar.bench import efficiency, interleaved, peak_rss_mb, reference_figures
 from mmar.bench.measure import flops, interleaved_seconds
+from mmar.stages.config import optimizer as build_optimizer
 
 STAGES = ("tokenizer", "generator", "refiner")
 RELEASED_BATCH = {"tokenizer": 512, "generator": 512, "refiner": 1}
@@ -125,7 +127,8 @@ def throughput(
     module, loss = build(stage, device)
     if compiled and module.not_compilable:
         return {"batch": batch_size, "precision": precision, "skipped": module.not_compilable}
-    optimizer = instantiate(module.config["optim"], _convert_="all")(module.parameter_groups())
+    lightning = LIGHTNING[precision]  # as training builds it (fused AdamW under bf16)
+    optimizer = build_optimizer(module.config["optim"], module.parameter_groups(), lightning)
     frames = CLIP_FRAMES if stage == "refiner" else module.window
     batch = random_batch(batch_size, frames, device)
 

@@ -24,7 +24,6 @@ release's setting), ``g = 0`` the unconditional one.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
 from collections.abc import Callable
@@ -34,7 +33,6 @@ from typing import Protocol
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from mmar.layout import TRACKER_DIM
 from mmar.models.control import Control, SACConfig, ScaleAwareControl
@@ -136,19 +134,30 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale) + shift
 
 
-def attention_kernel(q: Tensor) -> contextlib.AbstractContextManager:
-    """The math kernel for a reduced-precision CPU training step, else torch's choice.
+def reduced_precision_cpu_training(q: Tensor) -> bool:
+    """Whether ``q`` belongs to a bf16 (or float16) autocast training step on the CPU."""
+    if not (q.requires_grad and q.device.type == "cpu" and torch.is_autocast_enabled("cpu")):
+        return False
+    return torch.get_autocast_dtype("cpu") in (torch.bfloat16, torch.float16)
 
-    At MAN's 35 tokens torch's CPU flash kernel is a poor backward in bf16: 55 against 15 ms a
-    layer at batch 64 (the math kernel; 6 against 9 ms forward), 19% of a bf16 step. Both
-    compute the scores and the softmax in float32. float32 keeps torch's choice, so float32
-    training is bitwise as before."""
-    if q.requires_grad and q.device.type == "cpu":
-        # Under autocast the normalised q and k are float32; the kernel runs in autocast's dtype.
-        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else q.dtype
-        if dtype in (torch.bfloat16, torch.float16):
-            return sdpa_kernel(SDPBackend.MATH)
-    return contextlib.nullcontext()
+
+def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
+    """Softmax attention of the scaled ``q`` over ``k``, ``v`` ``[B, H, n, D]`` under ``mask``.
+
+    A reduced-precision CPU training step attends with two batched products in autocast's dtype
+    and a float32 softmax. At MAN's 35 tokens torch's CPU kernels are slow there: the flash
+    kernel's bf16 backward took 55 against 15 ms a layer at batch 64, and the math kernel, which
+    upcasts q, k and v to float32 and scales both by ``sqrt(scale)``, 75.5 against 61.2 ms a
+    layer's attention forward and backward with its linears (docs/speed.md). The scores round to
+    bf16 as the kernels' inputs already do (autocast casts q and k first): the outputs agree with
+    float64 to 5e-3 either way. Elsewhere (float32 training: bitwise as before, and inference)
+    torch's choice of kernel."""
+    if not reduced_precision_cpu_training(q):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=1.0)
+    scores = (q @ k.transpose(-1, -2)).float()
+    if mask is not None:
+        scores = scores.masked_fill(~mask, float("-inf"))
+    return scores.softmax(dim=-1).to(v.dtype) @ v
 
 
 class LayerCache:
@@ -188,8 +197,7 @@ class Attention(nn.Module):
         q, k = F.normalize(q, dim=-1) * temperature, F.normalize(k, dim=-1)
         if cache is not None:
             k, v = cache.extend(k, v)
-        with attention_kernel(q):
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=1.0)
+        out = attend(q, k, v, mask)
         return self.proj(out.transpose(1, 2).reshape(batch, n, width))
 
 

@@ -25,6 +25,7 @@ from mmar.data.datamodule import RANK_WEIGHT
 from mmar.data.resumable import set_rng_state
 from mmar.eval.evaluate import Evaluator
 from mmar.eval.metrics import metric_collection
+from mmar.stages.config import optimizer as build_optimizer
 from mmar.stages.config import section
 
 
@@ -156,8 +157,29 @@ class Stage(L.LightningModule):
         steps = math.ceil(batches / trainer.accumulate_grad_batches) * (trainer.max_epochs or 0)
         return min(steps, trainer.max_steps) if trainer.max_steps not in (-1, None) else steps
 
+    def configure_gradient_clipping(
+        self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None
+    ) -> None:
+        """Lightning's clipping, and for a fused optimiser (``optim.fused``) under bf16 as well.
+
+        Lightning's mixed-precision plugin refuses to clip for an optimiser that unscales its
+        gradients inside its step, since float16's GradScaler leaves them scaled until then. bf16
+        and float32 scale nothing: with no scaler the gradients clipped here are the true ones,
+        through the same torch function and parameter order as Lightning's."""
+        if not gradient_clip_val or getattr(self.trainer.precision_plugin, "scaler", None):
+            return super().configure_gradient_clipping(
+                optimizer, gradient_clip_val, gradient_clip_algorithm
+            )
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        if gradient_clip_algorithm == "value":
+            torch.nn.utils.clip_grad_value_(params, gradient_clip_val)
+        else:
+            torch.nn.utils.clip_grad_norm_(params, gradient_clip_val)
+
     def configure_optimizers(self):
-        optimizer = instantiate(self.config["optim"], _convert_="all")(self.parameter_groups())
+        # Lightning's precision of the attached trainer; none (a stage used alone): float32's
+        precision = getattr(self._trainer, "precision", None) or "32-true"
+        optimizer = build_optimizer(self.config["optim"], self.parameter_groups(), precision)
         schedule = instantiate(self.config["schedule"], _convert_="all")
         if getattr(schedule.func, "per_step", False):
             total, epochs = self._stepping_batches(), self.trainer.max_epochs

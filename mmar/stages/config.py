@@ -30,6 +30,22 @@ class AdamW:
     lr: float = 1.0e-4
     weight_decay: float = 1.0e-4
     betas: tuple[float, float] = (0.9, 0.999)
+    # torch's fused kernel: one pass over each parameter instead of about ten elementwise calls,
+    # 6-7x faster on the CPU at the released sizes (17.6 against 110 ms a MAN step). null: fused
+    # under bf16, where the step rounds differently anyway; float32 keeps the per-parameter loop,
+    # which trained the shipped records (it rounds differently from the fused kernel).
+    fused: bool | None = None
+
+
+def optimizer(optim: Mapping[str, Any], groups: Any, precision: str) -> torch.optim.Optimizer:
+    """The ``optim`` section's optimiser over ``groups`` for a stage trained in Lightning's
+    ``precision``, an AdamW's ``fused: null`` resolved (:class:`AdamW`)."""
+    from hydra.utils import instantiate
+
+    options = dict(optim)
+    if "fused" in options and options["fused"] is None:
+        options["fused"] = str(precision).startswith("bf16")
+    return instantiate(options, _convert_="all")(groups)
 
 
 @dataclass

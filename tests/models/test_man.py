@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import pytest
@@ -190,27 +189,29 @@ def bf16_gradients(man) -> dict[str, torch.Tensor]:
     return {n: p.grad.clone() for n, p in man.named_parameters()}
 
 
-def test_bf16_cpu_training_attends_with_the_math_kernel_to_the_same_gradients(monkeypatch):
-    # attention_kernel: the CPU flash kernel's bf16 backward is slow; the math kernel must give
-    # the same gradients (both score in float32; the margin is bf16 rounding of the outputs).
+def test_bf16_cpu_training_attends_with_products_to_the_same_gradients(monkeypatch):
+    # man.attend: torch's CPU kernels are slow for a bf16 backward at 35 tokens; the products
+    # must give the same gradients as torch's kernel (the margin: bf16 rounding of the scores
+    # and outputs, 5e-3 measured; a missing mask or scale moves them by far more).
     man = make_man(cond_dropout=0.0, drop_path=0.0).train()
-    flash_enabled = []
+    calls = []
     sdpa = torch.nn.functional.scaled_dot_product_attention
 
     def spy(*args, **kwargs):
-        flash_enabled.append(torch.backends.cuda.flash_sdp_enabled())
+        calls.append(torch.is_grad_enabled())
         return sdpa(*args, **kwargs)
 
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
-    math_grads = bf16_gradients(man)
-    assert flash_enabled == [False] * man.config.depth
+    product_grads = bf16_gradients(man)
+    assert calls == []
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         man(trackers(), torch.randn(2, man.config.length - man.config.num_start, 8))
-    assert flash_enabled[-man.config.depth :] == [True] * man.config.depth  # inference: torch's
-    monkeypatch.setattr(man_module, "attention_kernel", lambda q: contextlib.nullcontext())
-    flash_grads = bf16_gradients(man)
-    for name, grad in flash_grads.items():
-        assert (math_grads[name] - grad).norm() <= 2e-2 * grad.norm() + 1e-12, name
+    assert calls == [False] * man.config.depth  # inference: torch's kernel
+    monkeypatch.setattr(man_module, "reduced_precision_cpu_training", lambda q: False)
+    kernel_grads = bf16_gradients(man)
+    assert len(calls) == 2 * man.config.depth
+    for name, grad in kernel_grads.items():
+        assert (product_grads[name] - grad).norm() <= 2e-2 * grad.norm() + 1e-12, name
 
 
 def test_init_follows_the_release():

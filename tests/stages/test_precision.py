@@ -82,3 +82,20 @@ def test_bf16_trains_the_losses_of_float32(store, data, stage, one_thread):
     assert len(exact) == len(reduced) == 50
     for step, (a, b) in enumerate(zip(reduced, exact, strict=True)):
         assert abs(a - b) <= 1e-2 * abs(b), f"step {step}: bf16 {a} vs float32 {b}"
+
+
+@pytest.mark.parametrize(("precision", "fused"), [("bf16-mixed", True), ("32-true", False)])
+def test_the_optimiser_is_fused_under_bf16_and_clips_there_too(store, data, precision, fused):
+    """``optim.fused: null``: torch's fused AdamW under bf16, the per-parameter loop in float32.
+    Lightning's mixed-precision plugin refuses to clip for a fused optimiser; the stage clips by
+    norm itself where nothing scales the gradients. A clip far below the gradients' norm leaves
+    the last step's gradients at exactly that norm."""
+    stage, clip = generator(data), 1e-4
+    trainer = quiet_trainer(devices=1, max_steps=3, max_epochs=1, precision=precision,
+                            gradient_clip_val=clip, limit_val_batches=0)  # fmt: skip
+    L.seed_everything(0)
+    trainer.fit(stage, datamodule=MotionDataModule(store, batch_size=16, windows_per_sequence=8))
+    assert bool(trainer.optimizers[0].defaults["fused"]) is fused
+    grads = [p.grad for p in stage.parameters() if p.grad is not None]
+    norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    assert norm.item() == pytest.approx(clip, rel=1e-4)
