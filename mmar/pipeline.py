@@ -99,6 +99,9 @@ def stage_config(name: str, cfg: DictConfig) -> tuple[dict, dict, dict]:
     if isinstance(stage.get("optim"), dict) and stage["optim"].get("fused", False) is None:
         stage["optim"] = {k: v for k, v in stage["optim"].items() if k != "fused"}  # as compile
     hashed = {"stage": stage, "fit": schedule, "seed": cfg.seed, "precision": precision}
+    revision = getattr(spec.section, "training_revision", lambda section: None)(section)
+    if revision is not None:  # training the section does not show (absent: keys as before)
+        hashed["revision"] = revision
     if cfg.get("callbacks"):  # a callback may change what is trained (early stopping, ...)
         hashed["callbacks"] = OmegaConf.to_container(cfg.callbacks, resolve=True)
     return section, fit, hashed

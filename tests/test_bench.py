@@ -197,6 +197,25 @@ def test_training_targets_prefer_the_reference_timed_in_turn(monkeypatch, stub_r
     assert value == pytest.approx(1 / 0.39)
 
 
+def test_training_targets_take_the_precision_a_stage_fixes(monkeypatch, stub_reference):
+    # The release's tokenizer trains in float32 under any trainer: its bound is float32's, and
+    # bf16 (faster) is still held against the release.
+    from mmar.bench import training
+
+    monkeypatch.setattr(training, "reference_figures", lambda device="cpu": STUB_REFERENCE)
+    fixed = {"stage_precision": "fp32"}
+    measured = {
+        "tokenizer/batch64/fp32": {"windows_per_second": 30.0, "efficiency": 0.93, **fixed},
+        "tokenizer/batch64/bf16": {"windows_per_second": 50.0, "efficiency": 0.7, **fixed},
+    }
+    checks = training.targets(measured, "cpu")
+    assert checks["efficiency/tokenizer/batch64"] == {"precision": "fp32", "value": 0.93,
+                                                      "met": True}  # fmt: skip
+    assert checks["bf16_over_release/tokenizer/batch64"]["value"] > 0
+    only_bf16 = {"tokenizer/batch64/bf16": measured["tokenizer/batch64/bf16"]}
+    assert training.targets(only_bf16, "cpu")["efficiency/tokenizer/batch64"]["precision"] == "bf16"
+
+
 def test_interleaved_efficiency_is_against_the_reference_call_in_the_same_precision(
     stub_reference,
 ):

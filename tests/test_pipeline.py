@@ -317,6 +317,19 @@ def test_an_unset_fused_optimiser_leaves_stage_keys_as_they_were():
     assert stage_config("generator", forced)[2]["stage"]["optim"]["fused"] is True
 
 
+def test_a_tokenizer_that_drops_hashes_its_dropout_masks():
+    """The TMT tokenizer's dropout masks (mmar.models.dropout) are in the key of a tokenizer
+    that drops anything; a dropout-free one (every shipped record's) keeps its key."""
+    from mmar.models.dropout import MASKS
+    from mmar.pipeline import stage_config
+
+    assert compose("train", TINY).tokenizer.model.dropout == 0.0
+    assert "revision" not in stage_config("tokenizer", compose("train", TINY))[2]
+    dropping = compose("train", [*TINY, "tokenizer.model.dropout=0.1"])
+    assert stage_config("tokenizer", dropping)[2]["revision"] == MASKS
+    assert "revision" not in stage_config("generator", dropping)[2]  # its upstream key moves
+
+
 @needs_cxx
 def test_a_compiled_stage_trains_under_its_own_key(tmp_path):
     """``fit.compile``: the stage trains and validates compiled, under a key of its own; an eager

@@ -161,13 +161,18 @@ def throughput(
     }  # fmt: skip
     if stage == "refiner":
         result["frames_per_second"] = batch_size * frames / seconds
+    fixed = module.config.get("fit", {}).get("precision")  # the release's tokenizer: float32
+    if fixed is not None:
+        result["stage_precision"] = {v: k for k, v in LIGHTNING.items()}.get(fixed, fixed)
     return result
 
 
 def targets(measured: dict, device) -> dict:
-    """Per stage and batch: the chosen precision (the faster measured), its efficiency, and where
-    it is bf16 its windows/s over the release's (through the reference's float32 windows/s); both
-    against the reference timed in the same rotation where it was."""
+    """Per stage and batch: the chosen precision, its efficiency, and where bf16 is the faster its
+    windows/s over the release's (through the reference's float32 windows/s); both against the
+    reference timed in the same rotation where it was. The chosen precision is the one training
+    uses: what the stage's section fixes (``stage_precision``: the release's tokenizer trains in
+    float32 under any trainer), else the faster measured (what ``precision=auto`` picks)."""
     reference = reference_figures(str(device))["fp32"]["windows_per_second"]
     groups: dict[str, dict[str, dict]] = {}
     for key, figures in measured.items():
@@ -177,15 +182,17 @@ def targets(measured: dict, device) -> dict:
         groups.setdefault(stage_batch, {})[precision] = figures
     checks = {}
     for stage_batch, runs in groups.items():
-        chosen = max(runs, key=lambda p: runs[p]["windows_per_second"])
+        faster = max(runs, key=lambda p: runs[p]["windows_per_second"])
+        fixed = {f["stage_precision"] for f in runs.values() if "stage_precision" in f}
+        chosen = fixed.pop() if len(fixed) == 1 and fixed <= runs.keys() else faster
         value = runs[chosen].get("efficiency_interleaved", runs[chosen]["efficiency"])
         checks[f"efficiency/{stage_batch}"] = {
             "precision": chosen, "value": value, "met": value >= TARGETS["efficiency"]
         }  # fmt: skip
         release = TARGETS["release_vs_reference_fp32"].get(stage_batch.split("/")[0])
-        if chosen == "bf16" and release is not None:
-            fp32 = runs[chosen].get("reference_fp32_windows_per_second_interleaved", reference)
-            ratio = runs[chosen]["windows_per_second"] / fp32 / release
+        if faster == "bf16" and release is not None:
+            fp32 = runs[faster].get("reference_fp32_windows_per_second_interleaved", reference)
+            ratio = runs[faster]["windows_per_second"] / fp32 / release
             checks[f"bf16_over_release/{stage_batch}"] = {
                 "value": ratio, "met": ratio >= TARGETS["bf16_over_release"]
             }  # fmt: skip

@@ -6,7 +6,8 @@ LayerNorm -> bias-free Linear(width -> width). A block is ``x + drop(attn(LN(x))
 
 Dropout follows the release's layout (issue 12): the attention weights and both residual branches
 are dropped, the MLP's hidden layer is not; the decoder stack also drops its input embedding
-before the positions are added (``embed_dropout=True``). Every Linear weight inside the blocks and
+before the positions are added (``embed_dropout=True``). The residual and embedding dropouts draw
+their masks with :mod:`mmar.models.dropout` (F.dropout's distribution, a faster CPU mask). Every Linear weight inside the blocks and
 the output Linear start at N(0, 0.02) with zero biases, as the release initialises its VQ-VAE
 stacks (minGPT's init). The input Linear is outside what the release initialises (its ``emb`` /
 ``post_quant_emb`` sit beside the stacks), so it keeps PyTorch's default.
@@ -20,6 +21,8 @@ from typing import Protocol
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from mmar.models.dropout import Dropout
 
 INIT_STD = 0.02
 
@@ -68,7 +71,7 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(
             nn.Linear(width, ffn_ratio * width), nn.GELU(), nn.Linear(ffn_ratio * width, width)
         )
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
         x = x + self.drop(self.attn(self.norm1(x)))
@@ -88,7 +91,7 @@ class TransformerStack(nn.Module):
         super().__init__()
         width = config.width
         self.proj = nn.Linear(in_dim, width)
-        self.embed_drop = nn.Dropout(config.dropout) if embed_dropout else nn.Identity()
+        self.embed_drop = Dropout(config.dropout) if embed_dropout else nn.Identity()
         self.register_buffer(
             "positions", sinusoidal_positions(config.window, width), persistent=False
         )

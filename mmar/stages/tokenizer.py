@@ -22,6 +22,7 @@ from mmar import losses
 from mmar.body import GROUPS
 from mmar.layout import HEAD
 from mmar.models.checkpoint import model_classes
+from mmar.models.dropout import MASKS
 from mmar.models.tokenizer import MotionTokenizer, TokenizerConfig
 from mmar.stages.base import DatasetInfo, Stage
 from mmar.stages.config import AdamW, Fit, LossWeights, MultiStep
@@ -53,6 +54,13 @@ class TokenizerSection:
     schedule: MultiStep = field(default_factory=lambda: MultiStep(milestones=[30, 50], gamma=0.25))
     # the release trains the VQ-VAE in float32 whatever the trainer
     fit: Fit = field(default_factory=lambda: Fit(epochs=60, precision="32-true"))
+
+    @staticmethod
+    def training_revision(section: dict) -> str | None:
+        """What the stage key hashes beyond the section: the dropout masks' draw where the model
+        drops anything (:mod:`mmar.models.dropout`; keys of dropout-free tokenizers, every shipped
+        record's, stay as they were)."""
+        return MASKS if section["model"].get("dropout") else None
 
 
 class Reconstruction:

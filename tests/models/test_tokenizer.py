@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from mmar.models import MotionTokenizer, TokenizerConfig
+from mmar.models.dropout import Dropout
 from mmar.models.transformer import sinusoidal_positions
 from tests.conftest import TINY_TOKENIZER
 
@@ -154,7 +155,7 @@ def test_the_stacks_and_codebook_start_as_released():
 def test_dropout_is_on_attention_residuals_and_the_decoder_embedding_only():
     tokenizer = make(dropout=0.5).train()
     encoder, decoder = tokenizer.encoder, tokenizer.decoder
-    assert isinstance(decoder.embed_drop, torch.nn.Dropout) and decoder.embed_drop.p == 0.5
+    assert isinstance(decoder.embed_drop, Dropout) and decoder.embed_drop.p == 0.5
     assert isinstance(encoder.embed_drop, torch.nn.Identity)
     block = decoder.blocks[0]
     assert block.attn.dropout == 0.5 and block.drop.p == 0.5
