@@ -1,7 +1,8 @@
 """Training-step throughput of every MotionMAR stage at the released S1 sizes, with its efficiency.
 
 A step is what training does per batch: the stage's forward pass and every loss term at the
-release's weights (FK included), the backward pass and the optimiser's step (the release's AdamW
+release's weights (FK included; MAN's target tokens looked up, encoded once before the timing as
+training encodes them when it starts), the backward pass and the optimiser's step (the release's AdamW
 groups, fused under bf16 as training builds it; no gradient clipping or schedule, which are
 elementwise), on random inputs of the right
 shapes (speed does not depend on the values). Per stage, batch (``--batches``, default 64 and the
@@ -131,6 +132,11 @@ def throughput(
     optimizer = build_optimizer(module.config["optim"], module.parameter_groups(), lightning)
     frames = CLIP_FRAMES if stage == "refiner" else module.window
     batch = random_batch(batch_size, frames, device)
+    if hasattr(module, "fill_tokens"):  # MAN's target tokens, encoded before training as fit does
+        rows = batch["targets"].flatten(0, 1).cpu().numpy()
+        starts = torch.arange(batch_size) * frames
+        module.fill_tokens(rows, starts.numpy())
+        batch["start"] = starts.to(device)
 
     def step() -> None:
         with autocast(precision, torch.device(device)):

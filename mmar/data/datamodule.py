@@ -24,6 +24,7 @@ from mmar.data.store import MotionStore, StoreError, StoreSplit
 from mmar.distributed import Ranks, rank_share
 
 RANK_WEIGHT = "rank_weight"  # a DDP batch's loss weight (mmar.distributed.rank_share)
+START = "start"  # a training window's first row in its split (mmar.stages.target_tokens)
 
 
 def _as_batch(batch):
@@ -85,6 +86,7 @@ class WindowDataset(Dataset):
             )
             for key, arr in self.split.fields.items()
         }
+        batch[START] = torch.from_numpy(starts)  # the windows' first rows (MAN's target tokens)
         return batch if weight is None else {**batch, RANK_WEIGHT: torch.tensor(weight)}
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:

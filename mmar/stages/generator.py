@@ -32,12 +32,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mmar.data.datamodule import MotionDataModule
 from mmar.models.fast import FastPath
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.motionmar import Decoding, MotionMARPredictor, check_compatible
 from mmar.models.tokenizer import MotionTokenizer
 from mmar.stages.base import DatasetInfo, Stage, sequence_windows
 from mmar.stages.config import AdamW, Fit, WarmupHoldDecay
+from mmar.stages.target_tokens import TargetTokens, window_starts
 
 WEIGHTINGS = ("positions", "scales")
 
@@ -120,6 +122,7 @@ class GeneratorStage(Stage):
         check_compatible(tok, man)
         self.freeze(tokenizer=tokenizer)
         self._targets = FastPath()  # the tokenizer's float32 encoder, rebuilt if its weights change
+        self._tokens = TargetTokens()  # filled when training starts
         self.man = MotionAutoregressiveNetwork(man)
         # A plain attribute, not a submodule: the predictor wraps the live MAN and tokenizer.
         self.validate_with(
@@ -133,7 +136,9 @@ class GeneratorStage(Stage):
         scales = self.man.config.scales
         # The targets in float32 outside any autocast (as released), in eval mode (see train()).
         with torch.no_grad(), torch.autocast(self.device.type, enabled=False):
-            indices = self._target_encoder().encode(batch["targets"].float())
+            indices = self._tokens.lookup(batch.get("start"), scales)
+            if indices is None:  # no table (continuous latents, or batches without starts)
+                indices = self._target_encoder().encode(batch["targets"].float())
             inputs = self.man.teacher_inputs(self.tokenizer.quantizer, indices)
         outputs = self.man(batch["trackers"], inputs).float()
         target = torch.cat(indices, dim=1)
@@ -147,6 +152,25 @@ class GeneratorStage(Stage):
             terms["acc"] = correct.mean()
         loss = weigh_scales(per_position, scales, self.loss_config.scale_weighting)
         return loss, terms
+
+    def on_fit_start(self) -> None:
+        """The training windows' target tokens, encoded once (:mod:`mmar.stages.target_tokens`)."""
+        self._tokens.clear()
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if self.tokenizer.quantizer.codebook is None or not isinstance(
+            datamodule, MotionDataModule
+        ):
+            return
+        windows = datamodule.train_dataset()
+        starts = window_starts(windows.split.offsets, windows.sequences, windows.window)
+        self.fill_tokens(windows.split.fields["targets"], starts)
+
+    def fill_tokens(self, targets, starts) -> None:
+        """Encode the target windows at ``starts`` of a split's ``targets`` rows for ``lookup``."""
+        with torch.autocast(self.device.type, enabled=False):
+            encoder = self._target_encoder()
+            codes = self.tokenizer.quantizer.codebook.num_embeddings
+            self._tokens.fill(encoder.encode, targets, starts, self.window, codes)
 
     def _target_encoder(self) -> MotionTokenizer:
         """The frozen tokenizer with its encoder on the fast path's float32 linears where the
