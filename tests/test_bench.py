@@ -257,6 +257,14 @@ def test_the_bounds_are_the_chosen_paths():
         "cuda_fps_batch1", "efficiency_batch64/bf16", "end_to_end_batch1/threads2/bf16",
         "stream_p99_over_median/threads1/bf16", "stream_p99_over_median/threads2/bf16",
     ]  # fmt: skip
-    assert sorted(bounds(checks, "fp32", threads=2)) == [
+    fp32 = bounds(checks, "fp32", threads=2)  # no fp32 stream was measured: not met
+    assert sorted(fp32) == [
         "cuda_fps_batch1", "efficiency_batch64/fp32", "end_to_end_batch1/threads2/fp32",
+        "stream_p99_over_median/fp32",
+    ]  # fmt: skip
+    assert fp32["stream_p99_over_median/fp32"]["met"] is False
+    # a run that left the chosen path out cannot say its bounds hold
+    unmeasured = bounds({"cuda_fps_batch1": checks["cuda_fps_batch1"]}, "int8", threads=2)
+    assert [name for name, c in unmeasured.items() if c["met"] is False] == [
+        "efficiency_batch64/int8", "end_to_end_batch1/threads2/int8", "stream_p99_over_median/int8",
     ]  # fmt: skip

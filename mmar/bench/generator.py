@@ -184,16 +184,23 @@ def targets(online: dict, device: torch.device) -> dict:
 def bounds(checks: dict, chosen: str, threads: int) -> dict:
     """The checks of :func:`targets` that issue 18 sets: batch-64 efficiency, batch-1 end to end
     on ``threads`` threads and the stream's latency on every thread count measured, all on the
-    fast path in the precision ``chosen``; and the GPU's batch-1 frames/s where there is one."""
-    named = (f"efficiency_batch64/{chosen}", f"end_to_end_batch1/threads{threads}/{chosen}",
-             "cuda_fps_batch1")  # fmt: skip
+    fast path in the precision ``chosen``; and the GPU's batch-1 frames/s where there is one. A
+    bound the run did not measure (``--paths``, ``--batches`` or ``--stream-seconds 0`` left it
+    out) is not met: the run cannot say it holds."""
+    required = (f"efficiency_batch64/{chosen}", f"end_to_end_batch1/threads{threads}/{chosen}")
+    stream = f"stream_p99_over_median/{chosen}"
 
     def wanted(name: str) -> bool:
         if name.startswith("stream_p99_over_median/"):
             return name.endswith(f"/{chosen}")
-        return name in named
+        return name in (*required, "cuda_fps_batch1")
 
-    return {name: check for name, check in checks.items() if wanted(name)}
+    chosen_checks = {name: check for name, check in checks.items() if wanted(name)}
+    missing = [name for name in required if name not in chosen_checks]
+    if not any(name.startswith("stream_p99_over_median/") for name in chosen_checks):
+        missing.append(stream)
+    note = f"not measured: the run left out the {chosen} path here"
+    return chosen_checks | {name: {"value": None, "met": False, "note": note} for name in missing}
 
 
 def run(args: argparse.Namespace) -> dict:
