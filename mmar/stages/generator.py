@@ -165,6 +165,9 @@ class GeneratorStage(Stage):
         starts = window_starts(windows.split.offsets, windows.sequences, windows.window)
         self.fill_tokens(windows.split.fields["targets"], starts)
 
+    def on_fit_end(self) -> None:
+        self._tokens.clear()  # a later batch of other windows must not find these tokens
+
     def fill_tokens(self, targets, starts) -> None:
         """Encode the target windows at ``starts`` of a split's ``targets`` rows for ``lookup``."""
         with torch.autocast(self.device.type, enabled=False):

@@ -65,6 +65,7 @@ def test_training_from_the_table_trains_the_same_man(store, data, tokenizer_path
         torch.manual_seed(0)
         trainer(max_epochs=1, limit_val_batches=0).fit(stage, datamodule=datamodule(store))
         monkeypatch.undo()
+        assert stage._tokens.table is None  # cleared when fit ends
         windows = sum(encoded)
         return {k: v.clone() for k, v in stage.man.state_dict().items()}, windows
 
