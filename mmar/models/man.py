@@ -135,10 +135,12 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
 
 
 def reduced_precision_cpu_training(q: Tensor) -> bool:
-    """Whether ``q`` belongs to a bf16 (or float16) autocast training step on the CPU."""
-    if not (q.requires_grad and q.device.type == "cpu" and torch.is_autocast_enabled("cpu")):
+    """Whether ``q`` belongs to a bf16 (or float16) training step on the CPU: under autocast to
+    that dtype (where the normalised q is float32), or of a network held in it."""
+    if not (q.requires_grad and q.device.type == "cpu"):
         return False
-    return torch.get_autocast_dtype("cpu") in (torch.bfloat16, torch.float16)
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else q.dtype
+    return dtype in (torch.bfloat16, torch.float16)
 
 
 def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
