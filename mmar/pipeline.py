@@ -16,6 +16,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
@@ -85,19 +86,24 @@ def trainable_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
+def without_unset(options: Mapping[str, Any], key: str, unset: Any) -> dict:
+    """``options`` without ``key`` where it holds ``unset``, the value that trains as before the
+    option existed: an option added after stage keys were first made is hashed only when set, so
+    the keys from before it stay what they were (``fit.compile``, ``optim.fused``)."""
+    return {k: v for k, v in options.items() if k != key or v != unset}
+
+
 def stage_config(name: str, cfg: DictConfig) -> tuple[dict, dict, dict]:
     """A stage's resolved section (without ``fit``), its ``fit``, and what its cache key hashes:
     everything that changes the trained weights, not the cadence (:data:`CADENCE`)."""
     spec = get_family(cfg.family).stages[name]
     section = {**OmegaConf.to_container(cfg[spec.config_name(name)], resolve=True), **spec.fixed}
     fit = section.pop("fit")
-    schedule = {k: v for k, v in fit.items() if k not in CADENCE}
-    if not schedule.get("compile"):  # keys from before the option stay what they were
-        schedule.pop("compile", None)
+    schedule = without_unset({k: v for k, v in fit.items() if k not in CADENCE}, "compile", False)
     precision = stage_precision(cfg.trainer, fit)
     stage = dict(section)
-    if isinstance(stage.get("optim"), dict) and stage["optim"].get("fused", False) is None:
-        stage["optim"] = {k: v for k, v in stage["optim"].items() if k != "fused"}  # as compile
+    if isinstance(stage.get("optim"), dict):
+        stage["optim"] = without_unset(stage["optim"], "fused", None)
     hashed = {"stage": stage, "fit": schedule, "seed": cfg.seed, "precision": precision}
     revision = getattr(spec.section, "training_revision", lambda section: None)(section)
     if revision is not None:  # training the section does not show (absent: keys as before)

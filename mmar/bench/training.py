@@ -2,10 +2,9 @@
 
 A step is what training does per batch: the stage's forward pass and every loss term at the
 release's weights (FK included; MAN's target tokens looked up, encoded once before the timing as
-training encodes them when it starts), the backward pass and the optimiser's step (the release's AdamW
-groups, fused under bf16 as training builds it; no gradient clipping or schedule, which are
-elementwise), on random inputs of the right
-shapes (speed does not depend on the values). Per stage, batch (``--batches``, default 64 and the
+training encodes them when it starts), the backward pass and the optimiser's step (the release's
+AdamW groups, fused under bf16 as training builds it; no gradient clipping or schedule, which are
+elementwise), on random inputs of the right shapes (speed does not depend on the values). Per stage, batch (``--batches``, default 64 and the
 released batch: 512 windows for the tokenizer and MAN, 1 clip of 500 frames for the MRN) and
 precision (float32, and bf16 autocast: the release trains MAN in mixed precision): the median of
 ``--steps`` timed steps after ``--warmup``, windows/s (the MRN: clips/s and frames/s), and the
@@ -124,6 +123,7 @@ def throughput(
     from mmar.bench.reference import BATCH as REFERENCE_BATCH
     from mmar.bench.reference import autocast
     from mmar.bench.reference import calls as reference_calls
+    from mmar.data.datamodule import START
 
     module, loss = build(stage, device)
     if compiled and module.not_compilable:
@@ -136,7 +136,7 @@ def throughput(
         rows = batch["targets"].flatten(0, 1).cpu().numpy()
         starts = torch.arange(batch_size) * frames
         module.fill_tokens(rows, starts.numpy())
-        batch["start"] = starts.to(device)
+        batch[START] = starts.to(device)
 
     def step() -> None:
         with autocast(precision, torch.device(device)):

@@ -46,6 +46,12 @@ def held_out(names: list[str], fraction: float) -> np.ndarray:
     return mask
 
 
+def window_starts(offsets: np.ndarray, sequences: np.ndarray, window: int) -> np.ndarray:
+    """Every start row of a ``window``-frame window inside the given sequences of a split."""
+    ranges = [np.arange(offsets[s], offsets[s + 1] - window + 1) for s in sequences]
+    return np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.int64)
+
+
 class WindowDataset(Dataset):
     """``windows_per_sequence`` random windows of each eligible sequence, batched by ``__getitems__``."""
 
@@ -63,6 +69,10 @@ class WindowDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.sequences) * self.per_sequence
+
+    def starts(self) -> np.ndarray:
+        """Every start row a draw can pick: the windows an epoch samples from."""
+        return window_starts(self.split.offsets, self.sequences, self.window)
 
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         seq = self.sequences[np.asarray(indices) // self.per_sequence]

@@ -40,12 +40,16 @@ def keep_mask(shape: torch.Size, p: float, device: torch.device) -> tuple[Tensor
     return keep.view(-1)[:count].view(shape), threshold / LEVELS
 
 
+def check_probability(p: float, name: str) -> None:
+    if not 0.0 <= p < 1.0:
+        raise ValueError(f"{name}: p must be in [0, 1), got {p}")
+
+
 def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
     """``F.dropout(x, p, training)`` in distribution, with a faster mask on the CPU."""
     if not training or p == 0.0:
         return x
-    if not 0.0 <= p < 1.0:
-        raise ValueError(f"dropout: p must be in [0, 1), got {p}")
+    check_probability(p, "dropout")
     if x.device.type != "cpu" or sys.byteorder != "little" or round(p * LEVELS) == LEVELS:
         return F.dropout(x, p, training)
     keep, dropped = keep_mask(x.shape, p, x.device)
@@ -57,8 +61,7 @@ class Dropout(nn.Module):
 
     def __init__(self, p: float) -> None:
         super().__init__()
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"Dropout: p must be in [0, 1), got {p}")
+        check_probability(p, "Dropout")
         self.p = p
 
     def forward(self, x: Tensor) -> Tensor:

@@ -7,9 +7,9 @@ LayerNorm -> bias-free Linear(width -> width). A block is ``x + drop(attn(LN(x))
 Dropout follows the release's layout (issue 12): the attention weights and both residual branches
 are dropped, the MLP's hidden layer is not; the decoder stack also drops its input embedding
 before the positions are added (``embed_dropout=True``). The residual and embedding dropouts draw
-their masks with :mod:`mmar.models.dropout` (F.dropout's distribution, a faster CPU mask). Every Linear weight inside the blocks and
-the output Linear start at N(0, 0.02) with zero biases, as the release initialises its VQ-VAE
-stacks (minGPT's init). The input Linear is outside what the release initialises (its ``emb`` /
+their masks with :mod:`mmar.models.dropout` (F.dropout's distribution, a faster CPU mask). Every
+Linear weight inside the blocks and the output Linear start at N(0, 0.02) with zero biases, as the
+release initialises its VQ-VAE stacks (minGPT's init). The input Linear is outside what the release initialises (its ``emb`` /
 ``post_quant_emb`` sit beside the stacks), so it keeps PyTorch's default.
 """
 

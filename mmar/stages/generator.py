@@ -32,14 +32,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mmar.data.datamodule import MotionDataModule
+from mmar.data.datamodule import START, MotionDataModule
 from mmar.models.fast import FastPath
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.motionmar import Decoding, MotionMARPredictor, check_compatible
 from mmar.models.tokenizer import MotionTokenizer
 from mmar.stages.base import DatasetInfo, Stage, sequence_windows
 from mmar.stages.config import AdamW, Fit, WarmupHoldDecay
-from mmar.stages.target_tokens import TargetTokens, window_starts
+from mmar.stages.target_tokens import TargetTokens
 
 WEIGHTINGS = ("positions", "scales")
 
@@ -136,7 +136,7 @@ class GeneratorStage(Stage):
         scales = self.man.config.scales
         # The targets in float32 outside any autocast (as released), in eval mode (see train()).
         with torch.no_grad(), torch.autocast(self.device.type, enabled=False):
-            indices = self._tokens.lookup(batch.get("start"), scales)
+            indices = self._tokens.lookup(batch.get(START), scales)
             if indices is None:  # no table (continuous latents, or batches without starts)
                 indices = self._target_encoder().encode(batch["targets"].float())
             inputs = self.man.teacher_inputs(self.tokenizer.quantizer, indices)
@@ -162,8 +162,7 @@ class GeneratorStage(Stage):
         ):
             return
         windows = datamodule.train_dataset()
-        starts = window_starts(windows.split.offsets, windows.sequences, windows.window)
-        self.fill_tokens(windows.split.fields["targets"], starts)
+        self.fill_tokens(windows.split.fields["targets"], windows.starts())
 
     def on_fit_end(self) -> None:
         self._tokens.clear()  # a later batch of other windows must not find these tokens

@@ -27,12 +27,6 @@ CHUNK = 1024  # windows encoded at a time
 Encode = Callable[[Tensor], list[Tensor]]  # windows [N, T, J, 6] -> per-scale indices [N, t_k]
 
 
-def window_starts(offsets: np.ndarray, sequences: np.ndarray, window: int) -> np.ndarray:
-    """Every start row of a ``window``-frame window inside the given sequences of a split."""
-    ranges = [np.arange(offsets[s], offsets[s + 1] - window + 1) for s in sequences]
-    return np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.int64)
-
-
 class TargetTokens:
     """Token indices by window start: ``fill`` once, then ``lookup`` per batch."""
 

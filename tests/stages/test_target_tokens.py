@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from mmar.stages.target_tokens import TargetTokens, window_starts
+from mmar.data.datamodule import window_starts
+from mmar.stages.target_tokens import TargetTokens
 from tests.stages.test_generator_stage import datamodule, make_stage, tokenizer_paths, trainer
 
 __all__ = ["tokenizer_paths"]  # the module fixture, shared
@@ -23,7 +24,7 @@ def test_window_starts_are_every_window_inside_each_sequence():
 def test_the_table_gives_the_tokens_each_batch_would_encode(store, data, tokenizer_paths):
     stage = make_stage(data, tokenizer_paths)
     windows = datamodule(store, windows_per_sequence=16).train_dataset()
-    starts = window_starts(windows.split.offsets, windows.sequences, windows.window)
+    starts = windows.starts()
     stage.fill_tokens(windows.split.fields["targets"], starts)
     assert (stage._tokens.table[torch.from_numpy(starts)] >= 0).all()
     scales = stage.man.config.scales
@@ -72,8 +73,9 @@ def test_training_from_the_table_trains_the_same_man(store, data, tokenizer_path
     from_table, encoded_with_table = fit(table=True)
     per_batch, encoded_per_batch = fit(table=False)
     windows = datamodule(store).train_dataset()
-    starts = window_starts(windows.split.offsets, windows.sequences, windows.window)
-    assert encoded_with_table == len(starts)  # once each, when fit started: no batch encoded
+    assert encoded_with_table == len(
+        windows.starts()
+    )  # once each, when fit started: no batch encoded
     assert encoded_per_batch == len(windows)  # an epoch's windows
     assert from_table.keys() == per_batch.keys()
     for name, value in per_batch.items():
