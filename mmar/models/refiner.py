@@ -12,6 +12,12 @@ network (1.85 M parameters) and 512 for the unidirectional one. ``bidirectional=
 :meth:`MotionRefiner.step` runs it one frame at a time (live streaming) with the same result as
 the full pass. :meth:`MotionRefiner.frame` refines one frame of a window (a bidirectional
 stream's step) with the last layer run only as far as that frame's output reads.
+
+Under CPU bf16 autocast a training step runs the GRU in bf16 (torch's CPU GRU is on none of
+autocast's lists, so it would run in float32): 2.2-2.6x its forward and backward over 64 clips of
+500 frames (docs/speed.md). Its layers then run one at a time, with the inter-layer dropout drawn
+in float32 exactly as the GRU's own draws it, so bf16 and float32 training drop the same units.
+Float32, inference and validation keep the float32 GRU.
 """
 
 from __future__ import annotations
@@ -64,6 +70,14 @@ class RefinerConfig:
         return self.hidden // 2 if self.bidirectional else self.hidden
 
 
+def bf16_cpu_training(x: Tensor) -> bool:
+    """Whether ``x`` enters a training step under CPU bf16 autocast (gradients on)."""
+    return (
+        x.device.type == "cpu" and torch.is_grad_enabled() and torch.is_autocast_enabled("cpu")
+        and torch.get_autocast_dtype("cpu") == torch.bfloat16
+    )  # fmt: skip
+
+
 class MotionRefiner(nn.Module):
     """``refiner(theta [B, T, 22, 6]) -> theta + delta [B, T, 22, 6]``.
 
@@ -95,8 +109,27 @@ class MotionRefiner(nn.Module):
 
     def forward(self, theta: Tensor) -> Tensor:
         self._check(theta, frame_dims=2)
-        out, _ = self.gru(theta.flatten(2))
+        x = theta.flatten(2)
+        out = self._bf16_layers(x) if bf16_cpu_training(x) else self.gru(x)[0]
         return theta + self.head(out).unflatten(-1, theta.shape[-2:])
+
+    def _bf16_layers(self, x: Tensor) -> Tensor:
+        """``self.gru(x)[0]`` in bf16, a layer at a time. The dropout between layers is
+        ``F.dropout`` of the float32 output, as ATen's GRU draws it: its mask fills a tensor of
+        the output's strides (the GRU's output is not contiguous), so the same RNG state drops the
+        same units in either precision."""
+        gru = self.gru
+        directions = ("", "_reverse") if gru.bidirectional else ("",)
+        with torch.autocast("cpu", enabled=False):
+            x = x.to(torch.bfloat16)
+            for layer in range(gru.num_layers):
+                if layer:
+                    x = F.dropout(x.float(), gru.dropout, self.training).to(torch.bfloat16)
+                view = self._view(f"layer{min(layer, 1)}", x.shape[-1], 1, gru.bidirectional)
+                tensors = self._layers([layer], directions)
+                bf16 = {name: t.to(torch.bfloat16) for name, t in tensors.items()}
+                x, _ = functional_call(view, bf16, (x,))
+        return x
 
     def frame(self, theta: Tensor, index: int) -> Tensor:
         """``forward(theta)[:, index]`` (``[B, 22, 6]``) with less work, for a live stream.

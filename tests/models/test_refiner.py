@@ -105,3 +105,31 @@ def test_bad_input_and_config_fail_clearly():
     with pytest.raises(ValueError, match="dropout"):
         RefinerConfig(dropout=1.0)
     assert RefinerConfig(hidden=15, bidirectional=False).causal
+
+
+@pytest.mark.parametrize("bidirectional", [True, False])
+def test_a_bf16_training_step_runs_the_gru_in_bf16_with_float32s_dropout(bidirectional):
+    """Under CPU bf16 autocast with gradients on, the GRU runs in bf16 a layer at a time; its
+    inter-layer dropout drops the units float32's GRU drops from the same RNG state (p = 0.5: a
+    different mask would move the output by O(1), bf16 rounding by about 1e-2). Without gradients
+    (validation, inference) autocast leaves the float32 GRU, bitwise."""
+    model = refiner(bidirectional=bidirectional, dropout=0.5, hidden=64).train()
+    torch.nn.init.normal_(model.head.weight)
+    theta = motion(frames=40)
+    torch.manual_seed(3)
+    exact = model(theta)
+    torch.manual_seed(3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        reduced = model(theta)
+        with torch.no_grad():
+            torch.manual_seed(3)
+            unchanged = model(theta)
+            torch.manual_seed(3)
+            gru = model.gru(theta.flatten(2))[0]  # float32: on none of autocast's lists
+            expected = theta + model.head(gru).unflatten(-1, (22, 6))
+    assert not torch.equal(reduced, exact)  # the bf16 path ran
+    torch.testing.assert_close(reduced.float(), exact, rtol=0, atol=0.1)
+    assert gru.dtype == torch.float32 and torch.equal(unchanged, expected)
+    reduced.float().square().sum().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.dtype == torch.float32 and p.grad.abs().sum() > 0, name

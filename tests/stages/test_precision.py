@@ -11,6 +11,7 @@ from mmar import autoprecision
 from mmar.data.datamodule import MotionDataModule
 from mmar.models.motionmar import shared_with
 from mmar.stages.generator import GeneratorStage
+from mmar.stages.refiner import RefinerStage
 from mmar.stages.tokenizer import TokenizerStage
 from mmar.training import stage_precision
 from tests.conftest import TINY_TOKENIZER
@@ -53,10 +54,13 @@ def losses(make_stage, store, precision: str, steps: int = 50) -> list[float]:
     torch.manual_seed(0)
     stage, recorder = make_stage(), Losses()
     L.seed_everything(0)
-    data = MotionDataModule(store, batch_size=16, windows_per_sequence=40, val_fraction=0.2)
-    # 4 training sequences x 40 windows: 10 steps an epoch (a per-step schedule needs epochs)
-    trainer = quiet_trainer(devices=1, max_steps=steps, max_epochs=steps // 10, precision=precision,
-                            callbacks=[recorder],
+    if hasattr(stage, "datamodule"):  # the MRN: a clip of each of 4 training sequences a step
+        data, per_epoch = stage.datamodule(store, batch_size=1, val_fraction=0.2), 4
+    else:  # 4 training sequences x 40 windows: 10 steps an epoch
+        data = MotionDataModule(store, batch_size=16, windows_per_sequence=40, val_fraction=0.2)
+        per_epoch = 10
+    trainer = quiet_trainer(devices=1, max_steps=steps, max_epochs=-(-steps // per_epoch),
+                            precision=precision, callbacks=[recorder],
                             limit_val_batches=0)  # fmt: skip
     trainer.fit(stage, datamodule=data)
     return recorder.values
@@ -73,12 +77,23 @@ def generator(data):
     return GeneratorStage({"model": model}, data, tokenizer=frozen)
 
 
-@pytest.mark.parametrize("stage", [tokenizer, generator])
-def test_bf16_trains_the_losses_of_float32(store, data, stage, one_thread):
+def refiner(data, cache_dir):
+    """The MRN on untrained upstream networks, with clips of 100 frames: 81 GRU steps a direction,
+    the recurrence bf16 runs through (mmar.models.refiner)."""
+    upstream = generator(data)
+    config = {"model": {"hidden": 32}, "decoding": {"mode": "soft", "tau": 2.75},
+              "clip_frames": 100}  # fmt: skip
+    frozen = upstream.tokenizer.eval(), upstream.export().eval()
+    return RefinerStage(config, data, *frozen, cache_dir=str(cache_dir))
+
+
+@pytest.mark.parametrize("stage", [tokenizer, generator, refiner])
+def test_bf16_trains_the_losses_of_float32(store, data, stage, one_thread, tmp_path):
     """50 steps from the same initialisation on the same batches: bf16 autocast (its 8-bit
     mantissa, 2^-8 = 0.4% per rounding) stays within 1e-2 of float32's loss at every step."""
-    exact = losses(lambda: stage(data), store, "32-true")
-    reduced = losses(lambda: stage(data), store, "bf16-mixed")
+    make = (lambda: stage(data, tmp_path)) if stage is refiner else (lambda: stage(data))
+    exact = losses(make, store, "32-true")
+    reduced = losses(make, store, "bf16-mixed")
     assert len(exact) == len(reduced) == 50
     for step, (a, b) in enumerate(zip(reduced, exact, strict=True)):
         assert abs(a - b) <= 1e-2 * abs(b), f"step {step}: bf16 {a} vs float32 {b}"
