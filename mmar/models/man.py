@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mmar.layout import TRACKER_DIM
+from mmar.models import reduced_precision
 from mmar.models.control import Control, SACConfig, ScaleAwareControl
 
 MASK_MODES = ("block", "token")
@@ -134,15 +135,6 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale) + shift
 
 
-def reduced_precision_cpu_training(q: Tensor) -> bool:
-    """Whether ``q`` belongs to a bf16 (or float16) training step on the CPU: under autocast to
-    that dtype (where the normalised q is float32), or of a network held in it."""
-    if not (q.requires_grad and q.device.type == "cpu"):
-        return False
-    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else q.dtype
-    return dtype in (torch.bfloat16, torch.float16)
-
-
 def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
     """Softmax attention of the scaled ``q`` over ``k``, ``v`` ``[B, H, n, D]`` under ``mask``.
 
@@ -154,7 +146,7 @@ def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
     bf16 as the kernels' inputs already do (autocast casts q and k first): the outputs agree with
     float64 to 5e-3 either way. Elsewhere (float32 training: bitwise as before, and inference)
     torch's choice of kernel."""
-    if not reduced_precision_cpu_training(q):
+    if reduced_precision.training_dtype(q) is None:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=1.0)
     scores = (q @ k.transpose(-1, -2)).float()
     if mask is not None:
@@ -196,7 +188,7 @@ class Attention(nn.Module):
         qkv = F.linear(x, self.qkv.weight, bias).view(batch, n, 3, self.heads, -1)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)
         temperature = self.log_temperature.clamp(max=MAX_LOG_TEMPERATURE).exp()
-        q, k = F.normalize(q, dim=-1) * temperature, F.normalize(k, dim=-1)
+        q, k = reduced_precision.normalize(q) * temperature, reduced_precision.normalize(k)
         if cache is not None:
             k, v = cache.extend(k, v)
         out = attend(q, k, v, mask)
@@ -224,7 +216,10 @@ class Block(nn.Module):
         gamma1, gamma2, scale1, scale2, shift1, shift2 = self.ada(cond)[:, None].chunk(6, dim=-1)
         h = self.attn(modulate(self.norm(x), shift1, scale1), mask, cache)
         x = x + drop_path(h * gamma1, self.drop_rate, self.training)
-        h = self.mlp(modulate(self.norm(x), shift2, scale2))
+        fc1, gelu, fc2 = self.mlp
+        h = fc2(
+            reduced_precision.gelu(fc1(modulate(self.norm(x), shift2, scale2)), gelu.approximate)
+        )
         return x + drop_path(h * gamma2, self.drop_rate, self.training)
 
 

@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 from mmar.layout import ROT6D
+from mmar.models import reduced_precision
 
 OUTPUT_GAIN = 0.01  # xavier gain of the output Linear: the correction starts small
 GRU_TENSORS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
@@ -70,14 +71,6 @@ class RefinerConfig:
         return self.hidden // 2 if self.bidirectional else self.hidden
 
 
-def bf16_cpu_training(x: Tensor) -> bool:
-    """Whether ``x`` enters a training step under CPU bf16 autocast (gradients on)."""
-    return (
-        x.device.type == "cpu" and torch.is_grad_enabled() and torch.is_autocast_enabled("cpu")
-        and torch.get_autocast_dtype("cpu") == torch.bfloat16
-    )  # fmt: skip
-
-
 class MotionRefiner(nn.Module):
     """``refiner(theta [B, T, 22, 6]) -> theta + delta [B, T, 22, 6]``.
 
@@ -110,7 +103,8 @@ class MotionRefiner(nn.Module):
     def forward(self, theta: Tensor) -> Tensor:
         self._check(theta, frame_dims=2)
         x = theta.flatten(2)
-        out = self._bf16_layers(x) if bf16_cpu_training(x) else self.gru(x)[0]
+        bf16 = reduced_precision.training_dtype(x) == torch.bfloat16
+        out = self._bf16_layers(x) if bf16 else self.gru(x)[0]
         return theta + self.head(out).unflatten(-1, theta.shape[-2:])
 
     def _bf16_layers(self, x: Tensor) -> Tensor:

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-import mmar.models.man as man_module
+from mmar.models import reduced_precision
 from mmar.models.man import MANConfig, MotionAutoregressiveNetwork
 from mmar.models.quantizer import MultiScaleQuantizer, QuantizerConfig
 
@@ -189,9 +189,10 @@ def bf16_gradients(man) -> dict[str, torch.Tensor]:
     return {n: p.grad.clone() for n, p in man.named_parameters()}
 
 
-def test_bf16_cpu_training_attends_with_products_to_the_same_gradients(monkeypatch):
-    # man.attend: torch's CPU kernels are slow for a bf16 backward at 35 tokens; the products
-    # must give the same gradients as torch's kernel (the margin: bf16 rounding of the scores
+def test_bf16_cpu_training_gives_torchs_gradients(monkeypatch):
+    # mmar.models.reduced_precision: a bf16 CPU training step attends with products (torch's CPU
+    # kernels are slow for a bf16 backward at 35 tokens) and normalises q and k with its own
+    # backward; the gradients must be torch's kernels' (the margin: bf16 rounding of the scores
     # and outputs, 5e-3 measured; a missing mask or scale moves them by far more).
     man = make_man(cond_dropout=0.0, drop_path=0.0).train()
     calls = []
@@ -207,7 +208,7 @@ def test_bf16_cpu_training_attends_with_products_to_the_same_gradients(monkeypat
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         man(trackers(), torch.randn(2, man.config.length - man.config.num_start, 8))
     assert calls == [False] * man.config.depth  # inference: torch's kernel
-    monkeypatch.setattr(man_module, "reduced_precision_cpu_training", lambda q: False)
+    monkeypatch.setattr(reduced_precision, "training_dtype", lambda x: None)
     kernel_grads = bf16_gradients(man)
     assert len(calls) == 2 * man.config.depth
     for name, grad in kernel_grads.items():
