@@ -12,7 +12,8 @@ the same masks, so bf16 and float32 training see the same dropout. Off the CPU (
 there), on big-endian hosts and for a ``p`` that rounds to 1, ``F.dropout`` is used.
 
 :data:`MASKS` names this draw in the cache key of a stage that trains with it
-(``TokenizerSection.training_revision``).
+(``TokenizerSection.training_revision``): the tokenizer's residual, embedding and, on the CPU,
+attention-weight dropouts.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 LEVELS = 2**16
-MASKS = "random-words-3x16"  # the draw, as a stage cache key names it
+MASKS = "random-words-3x16, attention too"  # the draw, as a stage cache key names it
 FIELDS = 3  # 16-bit fields of a random int64 word below its sign bit
 SIGN = -(2**15)  # xor with it maps an int16's bits, read unsigned, onto the signed order
 

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mmar.models.dropout import Dropout
+from mmar.models.dropout import Dropout, dropout
 
 INIT_STD = 0.02
 
@@ -46,7 +46,12 @@ def sinusoidal_positions(length: int, dim: int) -> Tensor:
 
 
 class SelfAttention(nn.Module):
-    """Bidirectional multi-head attention, ``1/sqrt(d)`` scaled, its weights dropped in training."""
+    """Bidirectional multi-head attention, ``1/sqrt(d)`` scaled, its weights dropped in training.
+
+    Dropping on the CPU, it attends with two products, a float32 softmax and
+    :func:`~mmar.models.dropout.dropout`'s masks: torch's kernel takes its math path there with
+    ATen's ``bernoulli_``, 7.2-9.6 against 6.5-7.3 ms a layer forward and backward at the
+    released sizes and batch 64 (docs/speed.md). Without dropout, torch's kernel."""
 
     def __init__(self, width: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -58,7 +63,11 @@ class SelfAttention(nn.Module):
         batch, n, width = x.shape
         q, k, v = self.qkv(x).view(batch, n, 3, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
         p = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
+        if p == 0.0 or x.device.type != "cpu":
+            out = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
+        else:  # torch's CPU kernels drop through the math kernel and ATen's slower mask
+            scores = (q @ k.transpose(-1, -2)).float().mul_(q.shape[-1] ** -0.5)
+            out = dropout(scores.softmax(dim=-1), p).to(v.dtype) @ v
         return self.proj(out.transpose(1, 2).reshape(batch, n, width))
 
 

@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from mmar.models import MotionTokenizer, TokenizerConfig
-from mmar.models.dropout import Dropout
-from mmar.models.transformer import sinusoidal_positions
+from mmar.models.dropout import Dropout, dropout
+from mmar.models.transformer import SelfAttention, sinusoidal_positions
 from tests.conftest import TINY_TOKENIZER
 
 SCHEDULES = [(5, 10, 20), (10, 20), (2, 5, 10, 20), (20,)]
@@ -187,3 +187,22 @@ def test_quantisation_stays_in_float32_under_autocast():
         rounded = tokenizer.quantizer(latents.bfloat16().float())
     assert all(torch.equal(a, b) for a, b in zip(rounded.indices, mixed.indices, strict=True))
     torch.testing.assert_close(rounded.f_hat, mixed.f_hat, rtol=0, atol=0)
+
+
+def test_attention_dropping_on_the_cpu_attends_as_torchs_kernel_and_drops_weights():
+    """The CPU path of a dropping SelfAttention (products, mmar's masks): with a p that rounds
+    to a zero threshold nothing is dropped and it is torch's kernel's attention (float64); at
+    p = 0.5 it drops about half of the attention weights, doubling the kept ones."""
+    attn = SelfAttention(32, 4, dropout=2**-18).double()
+    x = torch.randn(3, 7, 32, dtype=torch.float64)
+    torch.testing.assert_close(attn.train()(x), attn.eval()(x))  # eval: torch's kernel
+    attn.dropout = 0.5
+    torch.manual_seed(1)
+    out = attn.train()(x)
+    torch.manual_seed(1)  # the forward's only draw is its mask
+    kept = dropout(torch.ones(3, 4, 7, 7, dtype=torch.float64), 0.5)
+    assert 0.4 < (kept == 0).double().mean() < 0.6 and set(kept.unique().tolist()) == {0.0, 2.0}
+    q, k, v = attn.qkv(x).view(3, 7, 3, 4, -1).permute(2, 0, 3, 1, 4).unbind(0)
+    weights = (q @ k.transpose(-1, -2) / 8**0.5).softmax(dim=-1)
+    expected = attn.proj(((weights * kept) @ v).transpose(1, 2).reshape(3, 7, 32))
+    torch.testing.assert_close(out, expected)
