@@ -4,14 +4,14 @@ A step is what training does per batch: the stage's forward pass and every loss 
 release's weights (FK included; MAN's target tokens looked up, encoded once before the timing as
 training encodes them when it starts), the backward pass and the optimiser's step (the release's
 AdamW groups, fused under bf16 as training builds it; no gradient clipping or schedule, which are
-elementwise), on random inputs of the right shapes (speed does not depend on the values). Per stage, batch (``--batches``, default 64 and the
-released batch: 512 windows for the tokenizer and MAN, 1 clip of 500 frames for the MRN) and
-precision (float32, and bf16 autocast: the release trains MAN in mixed precision): the median of
-``--steps`` timed steps after ``--warmup``, windows/s (the MRN: clips/s and frames/s), and the
-achieved GFLOP/s of forward + backward against the reference workload in the same precision: the
-reference measured once at the start (``efficiency``) and timed in turn with the steps
-(``efficiency_interleaved``, what the bounds are checked on: on a shared machine the load falls on
-both alike).
+elementwise), on random inputs of the right shapes (speed does not depend on the values). Per stage,
+batch (``--batches``, default 64 and the released batch: 512 windows for the tokenizer and MAN, 1
+clip of 500 frames for the MRN) and precision (float32, and bf16 autocast: the release trains MAN in
+mixed precision): the median of ``--steps`` timed steps after ``--warmup``, windows/s (the MRN:
+clips/s and frames/s), and the achieved GFLOP/s of forward + backward against the reference workload
+in the same precision: the reference measured once at the start (``efficiency``) and timed in turn
+with the steps (``efficiency_interleaved``, what the bounds are checked on: on a shared machine the
+load falls on both alike).
 
 The process keeps freed memory for reuse as training does (:mod:`mmar.allocator`); with
 ``--compile`` every network is compiled as ``fit.compile`` does (its warm-up steps compile).

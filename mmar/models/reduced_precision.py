@@ -3,9 +3,9 @@
 Under CPU bf16 autocast some of torch's ops are slow at MotionMAR's sizes or stay in float32:
 the attention kernels' bf16 backward at 35 tokens (:func:`mmar.models.man.attend`),
 ``F.normalize``'s backward (nine elementwise ops; :func:`normalize` takes five), the tanh
-GELU (:func:`gelu`) and the GRU (:class:`~mmar.models.refiner.MotionRefiner`). Each of those takes its lever only inside such
-a step, :func:`training_dtype`, so float32 training (which trained every shipped record),
-validation and inference keep torch's ops, bitwise.
+GELU (:func:`gelu`) and the GRU (:class:`~mmar.models.refiner.MotionRefiner`). Each of those
+takes its lever only inside such a step, :func:`training_dtype`, so float32 training (which
+trained every shipped record), validation and inference keep torch's ops, bitwise.
 """
 
 from __future__ import annotations
@@ -62,8 +62,9 @@ def gelu(x: Tensor, approximate: str = "none") -> Tensor:
     ATen's CPU kernel of the tanh form took 2.4x the erf form's time forward and backward in bf16
     (11.1 against 4.6 ms at ``[64, 35, 2048]``, MAN's MLP at batch 64). The two differ by at most
     4.7e-4 (at x = 2.7), about the rounding bf16 gives the activations themselves: their bf16
-    values differ for 1 % of bf16 inputs in [-8, 8], by one step wherever |GELU| >= 0.1 (tested). Float32 training,
-    validation and inference keep the tanh form MAN is defined with (VAR's).
+    values differ for 1 % of bf16 inputs in [-8, 8], by one step wherever |GELU| >= 0.1
+    (tested). Float32 training, validation and inference keep the tanh form MAN is defined with
+    (VAR's).
     """
     if approximate == "tanh" and training_dtype(x) is not None:
         approximate = "none"

@@ -14,10 +14,10 @@ the full pass. :meth:`MotionRefiner.frame` refines one frame of a window (a bidi
 stream's step) with the last layer run only as far as that frame's output reads.
 
 Under CPU bf16 autocast a training step runs the GRU in bf16 (torch's CPU GRU is on none of
-autocast's lists, so it would run in float32): 2.2-2.6x its forward and backward over 64 clips of
-500 frames (docs/speed.md). Its layers then run one at a time, with the inter-layer dropout drawn
-in float32 exactly as the GRU's own draws it, so bf16 and float32 training drop the same units.
-Float32, inference and validation keep the float32 GRU.
+autocast's lists, so it would run in float32): its forward and backward over 64 clips of 500
+frames 3.3-4.9 -> 1.5-2.2 s, the MRN's step 1.11x (docs/speed.md). Its layers then run one at a
+time, with the inter-layer dropout drawn in float32 exactly as the GRU's own draws it, so bf16 and
+float32 training drop the same units. Float32, inference and validation keep the float32 GRU.
 """
 
 from __future__ import annotations

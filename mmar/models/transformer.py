@@ -9,8 +9,9 @@ are dropped, the MLP's hidden layer is not; the decoder stack also drops its inp
 before the positions are added (``embed_dropout=True``). The residual and embedding dropouts draw
 their masks with :mod:`mmar.models.dropout` (F.dropout's distribution, a faster CPU mask). Every
 Linear weight inside the blocks and the output Linear start at N(0, 0.02) with zero biases, as the
-release initialises its VQ-VAE stacks (minGPT's init). The input Linear is outside what the release initialises (its ``emb`` /
-``post_quant_emb`` sit beside the stacks), so it keeps PyTorch's default.
+release initialises its VQ-VAE stacks (minGPT's init). The input Linear is outside what the
+release initialises (its ``emb`` / ``post_quant_emb`` sit beside the stacks), so it keeps
+PyTorch's default.
 """
 
 from __future__ import annotations

@@ -1,17 +1,18 @@
 """The frozen tokenizer's tokens of every training window, encoded once before MAN trains.
 
-MAN's stage reads only the token indices of a batch's target windows (teacher forcing rebuilds
-its inputs from them), the tokenizer is frozen, and a window's tokens depend on its frames alone.
-So the tokens of every window a training sequence can yield are encoded once, when training
-starts, and a batch looks its windows up by ``start`` (the first frame's row in the split, which
-:class:`~mmar.data.datamodule.WindowDataset` gives every batch). Encoding each batch instead was
-9 % of MAN's bf16 step at the released sizes (docs/speed.md). Encoding every start once costs
-what ``frames / windows_per_sequence`` epochs of batches did (an epoch draws that many windows a
-sequence, 500 in the release), and each later epoch gains it back. The encoder is the one a batch would use (the stage's float32 fast path), so
-the tokens are the ones it would have encoded: a kernel's rounding moves a latent by ~1e-7, far
-less than the gap between two codes' distances (tests/stages). The table is ``int16`` (``int32``
-for a codebook past 32768 codes), ``-1`` where no window starts: 70 bytes a frame at the released
-35 positions. Under DDP every rank fills the whole table.
+MAN's stage reads only the token indices of a batch's target windows (teacher forcing rebuilds its
+inputs from them), the tokenizer is frozen, and a window's tokens depend on its frames alone. So the
+tokens of every window a training sequence can yield are encoded once, when training starts, and a
+batch looks its windows up by ``start`` (the first frame's row in the split, which
+:class:`~mmar.data.datamodule.WindowDataset` gives every batch). Encoding each batch instead was 9 %
+of MAN's bf16 step at the released sizes (docs/speed.md). Encoding every start once costs what
+``frames / windows_per_sequence`` epochs of batches did (an epoch draws that many windows a
+sequence, 500 in the release), and each later epoch gains it back. The encoder is the one a batch
+would use (the stage's float32 fast path), so the tokens are the ones it would have encoded: a
+kernel's rounding moves a latent by ~1e-7, far less than the gap between two codes' distances
+(tests/stages). The table is ``int16`` (``int32`` for a codebook past 32768 codes), ``-1`` where no
+window starts: 70 bytes a frame at the released 35 positions. Under DDP every rank fills the whole
+table.
 """
 
 from __future__ import annotations

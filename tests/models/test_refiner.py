@@ -110,11 +110,12 @@ def test_bad_input_and_config_fail_clearly():
 @pytest.mark.parametrize("bidirectional", [True, False])
 def test_a_bf16_training_step_runs_the_gru_in_bf16_with_float32s_dropout(bidirectional):
     """Under CPU bf16 autocast with gradients on, the GRU runs in bf16 a layer at a time; its
-    inter-layer dropout drops the units float32's GRU drops from the same RNG state (p = 0.5: a
-    different mask would move the output by O(1), bf16 rounding by about 1e-2). Without gradients
-    (validation, inference) autocast leaves the float32 GRU, bitwise."""
+    inter-layer dropout drops the units float32's GRU drops from the same RNG state (p = 0.5, a
+    head of std 0.25: bf16 rounding moved the output by 0.012-0.021 over eight seeds, another
+    mask by 1.3-2.5, either side of the 0.1 bound). Without gradients (validation, inference)
+    autocast leaves the float32 GRU, bitwise."""
     model = refiner(bidirectional=bidirectional, dropout=0.5, hidden=64).train()
-    torch.nn.init.normal_(model.head.weight)
+    torch.nn.init.normal_(model.head.weight, std=0.25)
     theta = motion(frames=40)
     torch.manual_seed(3)
     exact = model(theta)
